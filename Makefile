@@ -1,0 +1,49 @@
+# airexo-adapt: the user-facing commands. Everything real lives behind `python -m pipeline` and friends.
+PY := .venv/bin/python
+SAMPLE_DIR ?= data/sample
+DATASET ?= $(SAMPLE_DIR)
+DATASET_NAME = $(notdir $(patsubst %/,%,$(DATASET)))
+OUT ?= outputs/$(DATASET_NAME)
+WORKERS ?=
+ARGS ?=
+
+.PHONY: setup adapt sample test bench push fidelity calibrate compare eval-policy lint clean
+
+setup:  ## system packages (as root, when missing), .venv/, project + RISE-2 plugin editable
+	@bash scripts/setup.sh
+
+$(SAMPLE_DIR)/dataset.yaml:
+	$(PY) -m sample --out $(SAMPLE_DIR)
+
+sample:  ## write the embedded sample recording (+ ground_truth/) to OUT (default data/sample)
+	$(PY) -m sample --out $(if $(filter outputs/$(DATASET_NAME),$(OUT)),$(SAMPLE_DIR),$(OUT)) $(ARGS)
+
+adapt: $(if $(filter $(SAMPLE_DIR),$(DATASET)),$(SAMPLE_DIR)/dataset.yaml)  ## convert DATASET (default: the sample) into OUT
+	$(PY) -m pipeline adapt $(DATASET) $(OUT) --overwrite $(if $(WORKERS),--workers $(WORKERS)) $(ARGS)
+
+test:  ## the test suite
+	$(PY) -m pytest $(ARGS)
+
+bench: $(SAMPLE_DIR)/dataset.yaml  ## throughput, floor and memory on the sample -> outputs/bench.json
+	$(PY) -m pipeline bench $(DATASET) $(ARGS)
+
+push:  ## upload a converted dataset: make push DATASET_DIR=outputs/sample REPO=user/name
+	$(PY) -m pipeline push $(DATASET_DIR) $(REPO) $(ARGS)
+
+fidelity: $(SAMPLE_DIR)/dataset.yaml  ## adapted frames vs ground_truth/ -> outputs/fidelity.json
+	$(PY) -m fidelity $(DATASET) $(OUT) $(ARGS)
+
+calibrate: $(SAMPLE_DIR)/dataset.yaml  ## ArUco + differentiable-rendering calibration of DATASET
+	$(PY) -m calibrate $(DATASET) $(ARGS)
+
+compare:  ## make compare A=<dataset> B=<dataset> OUT=<folder>
+	$(PY) -m compare $(A) $(B) --out $(OUT) $(ARGS)
+
+eval-policy:  ## make eval-policy CKPT=<checkpoint dir> DATASET=<converted dataset>
+	$(PY) -m lerobot_policy_rise2.evaluate --checkpoint $(CKPT) --dataset $(DATASET) $(ARGS)
+
+lint:
+	.venv/bin/ruff check .
+
+clean:
+	rm -rf outputs data/sample
