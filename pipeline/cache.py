@@ -1,0 +1,239 @@
+"""On-disk store of stage outputs, keyed by content hash, shared by every worker process.
+
+An entry is a directory ``<root>/<stage>/<key[:2]>/<key>/`` holding ``value.json`` (the output with
+every ndarray replaced by a reference) and one ``.npy`` per array. Arrays are loaded back as
+read-only memory maps, so a stage reading a cached episode pages in only what it touches and
+workers never ship frames through dask. Entries are written into a temporary directory and
+renamed into place, so a crashed or concurrent writer never leaves a half entry that looks done.
+
+An array that was itself loaded from the store and is saved unchanged (an identity stage) is
+hard-linked rather than copied.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib
+import json
+import os
+import shutil
+import threading
+import uuid
+import weakref
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+VALUE_FILE = "value.json"
+SUMMARY_FILE = "summary.json"
+HASHES_FILE = "file_hashes.json"
+_TAG = "__airexo__"
+
+
+def digest(obj: Any) -> str:
+    """sha256 of a JSON-able object in canonical form (sorted keys, no whitespace)."""
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_json_default)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _json_default(obj: Any) -> Any:
+    """Make configs hashable: numpy, paths, dataclasses, tuples and sets become plain JSON."""
+    if isinstance(obj, np.ndarray):
+        return {"ndarray": obj.tolist(), "dtype": str(obj.dtype)}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj)
+    raise TypeError(f"cannot fingerprint {type(obj).__name__}")
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
+    """sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+class StageCache:
+    """Content-addressed store of stage outputs (see the module docstring)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        # Arrays we handed out as memory maps, by id, so saving one unchanged can link its file.
+        self._loaded: dict[int, tuple[weakref.ref, Path]] = {}
+        self._lock = threading.Lock()
+
+    # Pickled into dask tasks: only the path travels; each process keeps its own bookkeeping.
+    def __getstate__(self) -> dict[str, Any]:
+        return {"root": self.root}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["root"])  # type: ignore[misc]
+
+    def entry_dir(self, stage: str, key: str) -> Path:
+        return self.root / stage / key[:2] / key
+
+    def has(self, stage: str, key: str) -> bool:
+        return (self.entry_dir(stage, key) / VALUE_FILE).is_file()
+
+    # ── saving ───────────────────────────────────────────────────────
+    def save(self, stage: str, key: str, value: Any, summary: dict[str, Any] | None = None) -> Path:
+        """Store ``value`` under (stage, key), replacing an older entry with the same key."""
+        final = self.entry_dir(stage, key)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = final.parent / f".{key}.tmp-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir()
+        try:
+            counter = [0]
+            tree = self._encode(value, tmp, counter)
+            (tmp / VALUE_FILE).write_text(json.dumps(tree))
+            (tmp / SUMMARY_FILE).write_text(json.dumps(summary or {}, default=_json_default))
+            if final.exists():
+                # A forced recompute: move the old entry aside first (rename is atomic, rmtree is not).
+                old = final.parent / f".{key}.old-{uuid.uuid4().hex[:8]}"
+                os.replace(final, old)
+                shutil.rmtree(old, ignore_errors=True)
+            os.replace(tmp, final)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return final
+
+    def _encode(self, obj: Any, folder: Path, counter: list[int]) -> Any:
+        if isinstance(obj, np.ndarray):
+            name = f"a{counter[0]:03d}.npy"
+            counter[0] += 1
+            src = self._source_file(obj)
+            if src is not None:
+                try:
+                    os.link(src, folder / name)
+                    return {_TAG: "npy", "file": name}
+                except OSError:
+                    pass  # another filesystem, or links not allowed: copy below
+            np.save(folder / name, np.ascontiguousarray(obj), allow_pickle=False)
+            return {_TAG: "npy", "file": name}
+        if isinstance(obj, np.generic):
+            return obj.item()
+        if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+            cls = type(obj)
+            fields = {f.name: self._encode(getattr(obj, f.name), folder, counter)
+                      for f in dataclasses.fields(obj) if f.init}
+            return {_TAG: "dataclass", "type": f"{cls.__module__}:{cls.__qualname__}", "fields": fields}
+        if isinstance(obj, Path):
+            return {_TAG: "path", "value": str(obj)}
+        if isinstance(obj, tuple):
+            return {_TAG: "tuple", "items": [self._encode(v, folder, counter) for v in obj]}
+        if isinstance(obj, list):
+            return [self._encode(v, folder, counter) for v in obj]
+        if isinstance(obj, dict):
+            if not all(isinstance(k, str) for k in obj):
+                raise TypeError("only dicts with string keys can be cached")
+            if _TAG in obj:
+                raise TypeError(f"dict key {_TAG!r} is reserved")
+            return {k: self._encode(v, folder, counter) for k, v in obj.items()}
+        if obj is None or isinstance(obj, (bool, int, float, str)):
+            return obj
+        raise TypeError(f"cannot cache a {type(obj).__name__}")
+
+    def _source_file(self, arr: np.ndarray) -> Path | None:
+        """The .npy this very array object was loaded from, if it still exists."""
+        with self._lock:
+            hit = self._loaded.get(id(arr))
+        if hit is None:
+            return None
+        ref, path = hit
+        return path if ref() is arr and path.is_file() else None
+
+    # ── loading ──────────────────────────────────────────────────────
+    def load(self, stage: str, key: str) -> Any:
+        """The stored value, arrays as read-only memory maps. KeyError if absent."""
+        folder = self.entry_dir(stage, key)
+        try:
+            tree = json.loads((folder / VALUE_FILE).read_text())
+        except FileNotFoundError:
+            raise KeyError(f"{stage}/{key}") from None
+        return self._decode(tree, folder)
+
+    def summary(self, stage: str, key: str) -> dict[str, Any]:
+        """The small summary saved beside the value (empty if none)."""
+        path = self.entry_dir(stage, key) / SUMMARY_FILE
+        return json.loads(path.read_text()) if path.is_file() else {}
+
+    def _decode(self, tree: Any, folder: Path) -> Any:
+        if isinstance(tree, list):
+            return [self._decode(v, folder) for v in tree]
+        if not isinstance(tree, dict):
+            return tree
+        tag = tree.get(_TAG)
+        if tag is None:
+            return {k: self._decode(v, folder) for k, v in tree.items()}
+        if tag == "npy":
+            return self._load_array(folder / tree["file"])
+        if tag == "dataclass":
+            cls = _import_dataclass(tree["type"])
+            return cls(**{k: self._decode(v, folder) for k, v in tree["fields"].items()})
+        if tag == "path":
+            return Path(tree["value"])
+        if tag == "tuple":
+            return tuple(self._decode(v, folder) for v in tree["items"])
+        raise ValueError(f"unknown cache tag {tag!r} in {folder}")
+
+    def _load_array(self, path: Path) -> np.ndarray:
+        try:
+            arr = np.load(path, mmap_mode="r", allow_pickle=False)
+        except ValueError:
+            # numpy cannot map a zero-length array; those are tiny anyway.
+            arr = np.load(path, allow_pickle=False)
+        if isinstance(arr, np.memmap):
+            with self._lock:
+                self._loaded = {k: v for k, v in self._loaded.items() if v[0]() is not None}
+                self._loaded[id(arr)] = (weakref.ref(arr), path)
+        return arr
+
+    # ── input file hashes (memoised on size + mtime, like git's index) ─────
+    def file_sha256(self, path: str | Path) -> str:
+        """sha256 of an input file, reusing an earlier result while its size and mtime are unchanged."""
+        path = Path(path).resolve()
+        st = path.stat()
+        stamp = [st.st_size, st.st_mtime_ns]
+        memo_path = self.root / HASHES_FILE
+        with self._lock:
+            memo = _read_json(memo_path)
+            hit = memo.get(str(path))
+            if hit and hit.get("stamp") == stamp:
+                return str(hit["sha256"])
+        sha = sha256_file(path)
+        with self._lock:
+            memo = _read_json(memo_path)
+            memo[str(path)] = {"stamp": stamp, "sha256": sha}
+            tmp = memo_path.with_name(f".{HASHES_FILE}.{uuid.uuid4().hex[:8]}")
+            tmp.write_text(json.dumps(memo, indent=1))
+            os.replace(tmp, memo_path)
+        return sha
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _import_dataclass(spec: str) -> type:
+    module, _, qualname = spec.partition(":")
+    obj: Any = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    if not (isinstance(obj, type) and dataclasses.is_dataclass(obj)):
+        raise ValueError(f"{spec} is not a dataclass")
+    return obj

@@ -1,0 +1,124 @@
+"""Where the task graph runs: in this process (synchronous), on a LocalCluster, or on a running scheduler.
+
+Every executor calls ``on_result(result)`` in the calling thread as each task finishes, so the
+caller can print progress and write finished episodes while later ones are still being computed.
+The synchronous executor runs one episode's tasks at a time, in episode order, with no threads
+or processes (for debugging and tests).
+
+Distributed runs need the workers to see the same paths as this process (the input dataset and
+the stage cache): with ``--scheduler`` on other machines, put both on a shared filesystem.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
+
+import dask
+from dask.callbacks import Callback
+from dask.delayed import Delayed
+
+from pipeline.dag import StageResult
+
+OnResult = Callable[[StageResult], None]
+
+
+def available_cores() -> int:
+    """Cores this process may run on (the affinity mask, not the machine's total)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class Executor(Protocol):
+    """Runs groups of delayed tasks (one group per episode) and reports each finished task."""
+
+    description: str
+
+    def run(self, groups: Sequence[Sequence[Delayed]], on_result: OnResult) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class SyncExecutor:
+    """dask's synchronous scheduler, one episode after another, in this thread."""
+
+    description = "synchronous (in process)"
+
+    def run(self, groups: Sequence[Sequence[Delayed]], on_result: OnResult) -> None:
+        def posttask(key: Any, result: Any, dsk: Any, state: Any, worker_id: Any) -> None:
+            if isinstance(result, StageResult):
+                on_result(result)
+
+        for group in groups:
+            if not group:
+                continue
+            with Callback(posttask=posttask):
+                dask.compute(*group, scheduler="synchronous")
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> SyncExecutor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class DistributedExecutor:
+    """A dask.distributed client: a LocalCluster (one single-threaded process per worker) or ``address``."""
+
+    def __init__(self, workers: int | None = None, address: str | None = None) -> None:
+        from distributed import Client, LocalCluster
+
+        self.cluster = None
+        if address:
+            self.client = Client(address)
+            self.description = f"dask scheduler at {address}"
+        else:
+            n = workers or available_cores()
+            # One thread per process: stages are numpy/torch/Open3D heavy and hold the GIL in parts;
+            # processes give real parallelism, and nannies pin BLAS/OpenMP to one thread each.
+            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                        dashboard_address=None, silence_logs=logging.WARNING)
+            self.client = Client(self.cluster)
+            self.description = f"LocalCluster, {n} worker process{'es' if n != 1 else ''}"
+
+    def run(self, groups: Sequence[Sequence[Delayed]], on_result: OnResult) -> None:
+        from distributed import as_completed
+
+        flat = [task for group in groups for task in group]
+        if not flat:
+            return
+        futures = self.client.compute(flat)
+        try:
+            for future in as_completed(futures):
+                on_result(future.result())  # re-raises a task's exception here
+        finally:
+            self.client.cancel([f for f in futures if not f.done()])
+
+    def close(self) -> None:
+        try:
+            self.client.close()
+        finally:
+            if self.cluster is not None:
+                self.cluster.close()
+
+    def __enter__(self) -> DistributedExecutor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def make_executor(workers: int | None = None, scheduler: str | None = None) -> SyncExecutor | DistributedExecutor:
+    """``scheduler`` wins; ``workers == 0`` is synchronous; else a LocalCluster of ``workers`` (default: cores)."""
+    if scheduler:
+        return DistributedExecutor(address=scheduler)
+    if workers == 0:
+        return SyncExecutor()
+    return DistributedExecutor(workers=workers)

@@ -1,0 +1,193 @@
+"""The real stages, registered for the DAG: scan -> ingest -> encoder_to_pose -> visual -> filter (-> write).
+
+Each entry adapts a ``stages.*`` function to the DAG's calling convention and says which part of
+the configuration its output depends on, so that changing, say, ``min_episode_s`` re-runs only the
+filter, while a new calibration re-runs everything from ingest. Stage modules are imported inside
+the adapters: this module loads without them (tests use fakes), and workers import what they run.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import Any
+
+from pipeline.cache import sha256_file
+from pipeline.dag import EpisodeSource, PipelineSpec, RunContext, ScanSpec, StageSpec
+
+VISUAL_MODES = ("passthrough", "adapt")
+
+_INGEST_CODE = ("stages.ingest", "stages._mcap_source", "stages._mcap_decode", "schemas.recording",
+                "kinematics.mapping")
+_POSE_CODE = ("stages.encoder_to_pose", "kinematics.chain", "kinematics.mapping", "kinematics.urdf")
+_VISUAL_CODE = ("stages.visual", "stages.masks", "stages.inpaint", "stages.overlay", "stages.refine",
+                "stages.depth_adapt", "render.renderer", "render.urdf_visuals", "kinematics.chain")
+
+
+# ── per-process resources (built once per worker, not per episode) ──
+
+_arm_cache: dict[Any, Any] = {}
+_reference_cache: dict[Any, Any] = {}
+
+
+def arm_kinematics(ctx: RunContext) -> dict[str, Any]:
+    """One ``ArmKinematics`` per arm of the robot URDF (the chain is expensive to build)."""
+    from kinematics.chain import ArmKinematics
+    from kinematics.descriptions import resolve_urdf
+
+    cfg = ctx.config
+    key = (cfg.robot_urdf, tuple((a, s.joints, s.tcp_link, s.tcp_offset_m) for a, s in cfg.arms.items()))
+    if key not in _arm_cache:
+        urdf = resolve_urdf(cfg.robot_urdf)
+        _arm_cache[key] = {arm: ArmKinematics(urdf, list(spec.joints), tcp_link=spec.tcp_link,
+                                              tcp_offset_m=spec.tcp_offset_m)
+                           for arm, spec in cfg.arms.items()}
+    return _arm_cache[key]
+
+
+def reference_scene(ctx: RunContext) -> Any:
+    """The empty-workspace reference (``reference.mcap``) for the depth adaptor, or None."""
+    path = ctx.dataset_root / "reference.mcap"
+    if not path.is_file():
+        return None
+    if path not in _reference_cache:
+        from stages.depth_adapt import reference_scene as build
+        from stages.ingest import read_reference
+
+        depth_mm, rgb = read_reference(path, with_color=True, salvage=ctx.salvage)
+        _reference_cache[path] = build(depth_mm, rgb)
+    return _reference_cache[path]
+
+
+# ── fingerprints ────────────────────────────────────────────────────
+
+@functools.lru_cache(maxsize=16)
+def urdf_fingerprint(spec: str) -> dict[str, str]:
+    """The URDF spec and the sha256 of the file it resolves to (a changed model changes the keys)."""
+    try:
+        from kinematics.descriptions import resolve_urdf
+
+        return {"spec": spec, "sha256": sha256_file(resolve_urdf(spec))}
+    except Exception:  # noqa: BLE001 - unresolvable here: the stage itself will report it properly
+        return {"spec": spec}
+
+
+def _arms_spec(ctx: RunContext) -> dict[str, Any]:
+    return {a: {"joints": list(s.joints), "tcp_link": s.tcp_link, "tcp_offset_m": list(s.tcp_offset_m)}
+            for a, s in ctx.config.arms.items()}
+
+
+def ingest_fingerprint(ctx: RunContext) -> dict[str, Any]:
+    cal = ctx.calibration
+    return {
+        "task": ctx.config.task, "fps": ctx.config.fps, "max_joint_gap_ms": ctx.config.max_joint_gap_ms,
+        "arms": _arms_spec(ctx), "robot_urdf": urdf_fingerprint(ctx.config.robot_urdf), "salvage": ctx.salvage,
+        "camera": cal.camera.to_dict() if cal.camera is not None else None,
+        "encoders": {a: {k: v for k, v in c.to_dict().items() if k != "T_camera_base"} for a, c in cal.arms.items()},
+    }
+
+
+def pose_fingerprint(ctx: RunContext) -> dict[str, Any]:
+    return {"arms": _arms_spec(ctx), "robot_urdf": urdf_fingerprint(ctx.config.robot_urdf),
+            "T_camera_base": {a: c.T_camera_base.tolist() for a, c in ctx.calibration.arms.items()}}
+
+
+def passthrough_fingerprint(ctx: RunContext) -> dict[str, Any]:
+    return {"mode": "passthrough"}
+
+
+def visual_fingerprint(ctx: RunContext) -> dict[str, Any]:
+    ref = ctx.dataset_root / "reference.mcap"
+    return {"mode": ctx.options.get("visual", "passthrough"), "pose": pose_fingerprint(ctx),
+            "exo_urdf": urdf_fingerprint(ctx.config.exoskeleton_urdf),
+            "reference": ctx.options.get("reference_sha256") if ref.is_file() else None,
+            "visual_config": ctx.options.get("visual_config")}
+
+
+def filter_fingerprint(ctx: RunContext) -> dict[str, Any]:
+    cfg = ctx.config
+    return {"arms": cfg.arm_names, "min_episode_s": cfg.min_episode_s, "max_dropped_frac": cfg.max_dropped_frac,
+            "sampling": cfg.sampling, "keyframes": cfg.keyframes}
+
+
+# ── adapters (module level: dask pickles them by reference) ─────────
+
+def scan_file(ctx: RunContext, path: Path) -> list[Any]:
+    from stages.ingest import scan_episodes
+
+    return scan_episodes(path, salvage=ctx.salvage)
+
+
+def scan_fingerprint(ctx: RunContext) -> dict[str, Any]:
+    return {"salvage": ctx.salvage}
+
+
+def ingest_stage(ctx: RunContext, source: EpisodeSource) -> Any:
+    from stages.ingest import ingest_episode
+
+    lower = {arm: kin.joint_lower_rad for arm, kin in arm_kinematics(ctx).items()}
+    return ingest_episode(source.span, ctx.config, ctx.calibration, lower, salvage=ctx.salvage)
+
+
+def pose_stage(ctx: RunContext, source: EpisodeSource, ingested: Any) -> Any:
+    from stages.encoder_to_pose import encoder_to_pose
+
+    return encoder_to_pose(ingested, ctx.config, ctx.calibration, arm_kinematics(ctx))
+
+
+def passthrough_stage(ctx: RunContext, source: EpisodeSource, ingested: Any) -> Any:
+    from stages.passthrough import passthrough
+
+    return passthrough(ingested)
+
+
+def adapt_visual_stage(ctx: RunContext, source: EpisodeSource, ingested: Any) -> Any:
+    from stages.visual import visual_episode
+
+    return visual_episode(ingested, ctx.config, ctx.calibration, reference=reference_scene(ctx))
+
+
+def filter_stage(ctx: RunContext, source: EpisodeSource, ingested: Any, pose: Any) -> Any:
+    from stages.filter import filter_episode
+
+    return filter_episode(ingested, pose, ctx.config)
+
+
+def summarize_ingest(ep: Any) -> dict[str, Any]:
+    return {"frames": int(ep.n_frames), "frames_in": int(ep.frames_in),
+            "drops": {k: int(v) for k, v in ep.drops.items()}}
+
+
+def summarize_filter(verdict: Any) -> dict[str, Any]:
+    return {"frames": int(len(verdict.frame_keep)), "keep": bool(verdict.keep), "reasons": list(verdict.reasons),
+            "frames_kept": int(verdict.frame_keep.sum())}
+
+
+def default_pipeline(visual: str = "passthrough") -> PipelineSpec:
+    """The production DAG. ``visual``: ``passthrough`` (recorded frames) or ``adapt`` (``stages.visual``)."""
+    if visual not in VISUAL_MODES:
+        raise ValueError(f"visual must be one of {VISUAL_MODES}, got {visual!r}")
+    if visual == "passthrough":
+        visual_stage = StageSpec("visual", ("ingest",), passthrough_stage, passthrough_fingerprint,
+                                 code_modules=("stages.passthrough",))
+    else:
+        visual_stage = StageSpec("visual", ("ingest",), adapt_visual_stage, visual_fingerprint,
+                                 code_modules=_VISUAL_CODE)
+    return PipelineSpec(
+        scan=ScanSpec(scan_file, scan_fingerprint, code_modules=("stages.ingest", "stages._mcap_source", "stages._mcap_decode")),
+        stages=(
+            StageSpec("ingest", (), ingest_stage, ingest_fingerprint, code_modules=_INGEST_CODE,
+                      summarize=summarize_ingest),
+            StageSpec("encoder_to_pose", ("ingest",), pose_stage, pose_fingerprint, code_modules=_POSE_CODE),
+            visual_stage,
+            StageSpec("filter", ("ingest", "encoder_to_pose"), filter_stage, filter_fingerprint,
+                      code_modules=("stages.filter",), summarize=summarize_filter),
+        ),
+        write_inputs={"ingested": "ingest", "pose": "encoder_to_pose", "visual": "visual", "verdict": "filter"},
+    )
+
+
+def floor_pipeline() -> PipelineSpec:
+    """Decode + write only (the benchmark's floor): ingest, then the writer with zero state."""
+    full = default_pipeline()
+    return PipelineSpec(scan=full.scan, stages=(full.stage("ingest"),), write_inputs={"ingested": "ingest"})

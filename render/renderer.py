@@ -1,0 +1,468 @@
+"""CPU ray-casting renderer for rigid, posed parts (robot links, exoskeleton, scene objects).
+
+Design (why it is fast enough for two model renders per frame at 640x360 on 2 cores):
+
+* Each part lives in its own Open3D ``RaycastingScene`` (Embree BVH) built once, in the part's own
+  frame. A frame never rebuilds geometry: the camera rays are moved into the part's frame instead
+  (``o_part = R^T (0 - t)``, ``d_part = R^T d_camera`` for ``T_camera_part = [R | t]``).
+* Rays are cast only where the part can be: the part's 3-D convex hull is projected each frame and
+  filled as a polygon (dilated by a pixel so the test is conservative); pixels already covered by a
+  nearer surface than the part's nearest point are skipped, and parts are visited near to far.
+* Camera ray directions are stored with unit z (``K^-1 [u, v, 1]``, lens distortion undone once at
+  construction), so Embree's parametric hit distance *is* the z-depth, in every part's frame alike.
+* Shading is done once per visible pixel at the end (not per part hit).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from render.urdf_visuals import DEFAULT_MAX_TRIANGLES, load_visuals
+from schemas.calibration import CameraIntrinsics
+
+NEAR_M = 0.01
+"""Near clipping distance (z, metres): surfaces closer than this to the camera plane are not drawn
+reliably (their hull is clipped here)."""
+
+DEFAULT_LIGHT_POSITION_CAMERA = (0.0, -0.1, 0.0)
+"""Point light 10 cm above the lens (camera frame, y down), like a ring/flash light near the camera."""
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    """One rendered view. ``depth_m`` is z in the camera frame (0 where nothing was hit)."""
+
+    depth_m: np.ndarray  # (H, W) float32, z (not ray length), 0 = no hit
+    part_id: np.ndarray  # (H, W) int32, -1 = no hit
+    normal_camera: np.ndarray  # (H, W, 3) float32 unit normals facing the camera, 0 = no hit
+    rgb: np.ndarray  # (H, W, 3) uint8 shaded colour, black background
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(H, W) bool: pixels where some part was hit."""
+        return self.part_id >= 0
+
+
+@dataclass
+class _Part:
+    name: str
+    scene: o3d.t.geometry.RaycastingScene
+    hull_points: np.ndarray  # (P, 3) float64, part frame: convex hull vertices (culling)
+    hull_edges: np.ndarray  # (E, 2) int: hull edges (clipping against the near plane)
+    hull_planes: np.ndarray  # (F, 4): outward n, d with n.x + d <= 0 inside (camera-inside test)
+    face_normals: np.ndarray  # (T, 3) float32 unit, part frame
+    corner_normals: np.ndarray | None  # (T, 3, 3) float32 smooth normals per triangle corner
+    color: np.ndarray  # (3,) or (T, 3) float32 in [0, 1]
+
+
+def _as_color(color_rgb: Sequence[float] | np.ndarray, n_triangles: int) -> np.ndarray:
+    """(3,) or (T, 3) float32 in [0, 1]; integer arrays are read as 0..255."""
+    c = np.asarray(color_rgb)
+    scale = 255.0 if np.issubdtype(c.dtype, np.integer) else 1.0
+    c = np.clip(c.astype(np.float64) / scale, 0.0, 1.0).astype(np.float32)
+    if c.shape not in ((3,), (n_triangles, 3)):
+        raise ValueError(f"color_rgb must have shape (3,) or ({n_triangles}, 3), got {c.shape}")
+    return c
+
+
+def _corner_normals(vertices: np.ndarray, triangles: np.ndarray, crease_deg: float) -> np.ndarray | None:
+    """Smooth normals per triangle corner: area-weighted average of the faces around the corner's
+    vertex whose normal is within ``crease_deg`` of this face's, so edges sharper than that stay sharp.
+
+    Vertices are welded by position first (STL files and OBJ UV seams duplicate them). Returns None
+    when a vertex has so many faces that the pair list would be huge (then flat shading is used).
+    """
+    v = vertices[triangles]
+    raw = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])  # |raw| = 2 * area
+    length = np.linalg.norm(raw, axis=1, keepdims=True)
+    unit = raw / np.maximum(length, 1e-30)
+    extent = float(np.ptp(vertices, axis=0).max()) or 1.0
+    _, welded = np.unique(np.round(vertices / (extent * 1e-6)).astype(np.int64), axis=0, return_inverse=True)
+    corner_vertex = welded.reshape(-1)[triangles].reshape(-1)
+    n_corners = corner_vertex.size
+    corner_face = np.repeat(np.arange(len(triangles)), 3)
+    order = np.argsort(corner_vertex, kind="stable")
+    sorted_vertex = corner_vertex[order]
+    starts = np.flatnonzero(np.r_[True, sorted_vertex[1:] != sorted_vertex[:-1]])
+    counts = np.diff(np.r_[starts, n_corners])
+    group = np.repeat(np.arange(len(starts)), counts)  # group of each sorted corner
+    reps = counts[group]
+    if int(reps.sum()) > 20_000_000:
+        return None
+    i_sorted = np.repeat(np.arange(n_corners), reps)
+    within = np.arange(i_sorted.size) - np.repeat(np.cumsum(reps) - reps, reps)
+    j_sorted = starts[group[i_sorted]] + within
+    ci, cj = order[i_sorted], order[j_sorted]
+    fi, fj = corner_face[ci], corner_face[cj]
+    keep = np.einsum("ij,ij->i", unit[fi], unit[fj]) >= np.cos(np.deg2rad(crease_deg))
+    ci, fj = ci[keep], fj[keep]
+    acc = np.stack([np.bincount(ci, weights=raw[fj, k], minlength=n_corners) for k in range(3)], axis=1)
+    norm = np.linalg.norm(acc, axis=1, keepdims=True)
+    flat = np.repeat(unit, 3, axis=0)
+    acc = np.where(norm > 1e-30, acc / np.maximum(norm, 1e-30), flat)
+    return acc.reshape(-1, 3, 3).astype(np.float32)
+
+
+def _hull(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Convex hull points, edges and outward planes; a slightly inflated bounding box for flat or
+    degenerate geometry (qhull rejects coplanar input)."""
+    import trimesh
+
+    try:
+        hull = trimesh.convex.convex_hull(vertices)
+        if len(hull.faces) >= 4 and hull.volume > 0:
+            pts = np.asarray(hull.vertices, dtype=np.float64)
+            edges = np.asarray(hull.edges_unique, dtype=np.int64)
+            normals = np.asarray(hull.face_normals, dtype=np.float64)
+            d = -np.einsum("ij,ij->i", normals, pts[hull.faces[:, 0]])
+            return pts, edges, np.column_stack([normals, d])
+    except Exception:  # qhull errors on flat input; the box below is always valid
+        pass
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    pad = 1e-6 * max(float((hi - lo).max()), 1e-3)
+    lo, hi = lo - pad, hi + pad
+    box = trimesh.creation.box(bounds=np.stack([lo, hi]))
+    pts = np.asarray(box.vertices, dtype=np.float64)
+    normals = np.asarray(box.face_normals, dtype=np.float64)
+    d = -np.einsum("ij,ij->i", normals, pts[box.faces[:, 0]])
+    return pts, np.asarray(box.edges_unique, dtype=np.int64), np.column_stack([normals, d])
+
+
+def _clip_polygon(poly: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Sutherland-Hodgman clip of a convex polygon (K, 2) to the box [lo, hi]."""
+    if np.all(poly >= lo) and np.all(poly <= hi):
+        return poly
+    for axis in (0, 1):
+        for bound, keep_below in ((lo[axis], False), (hi[axis], True)):
+            if len(poly) == 0:
+                return poly
+            inside = poly[:, axis] <= bound if keep_below else poly[:, axis] >= bound
+            if inside.all():
+                continue
+            out = []
+            nxt = np.roll(poly, -1, axis=0)
+            nxt_inside = np.roll(inside, -1)
+            for p, q, pin, qin in zip(poly, nxt, inside, nxt_inside, strict=True):
+                if pin:
+                    out.append(p)
+                if pin != qin:
+                    s = (bound - p[axis]) / (q[axis] - p[axis])
+                    out.append(p + s * (q - p))
+            poly = np.array(out).reshape(-1, 2)
+    return poly
+
+
+class Renderer:
+    """Render posed rigid parts with a pinhole (optionally plumb_bob-distorted) camera.
+
+    Build once per model (add parts / a URDF), then call :meth:`render` per frame with each visible
+    part's ``T_camera_part``; parts missing from that dict are hidden. Part ids are consecutive from
+    ``first_part_id`` (give each renderer its own range when their results are composited).
+    """
+
+    def __init__(self, intrinsics: CameraIntrinsics, *,
+                 light_position_camera: Sequence[float] = DEFAULT_LIGHT_POSITION_CAMERA,
+                 ambient: float = 0.3, diffuse: float = 0.7, specular: float = 0.25, shininess: float = 32.0,
+                 smooth_normals: bool = True, crease_deg: float = 35.0, first_part_id: int = 0,
+                 n_threads: int = 0) -> None:
+        self.intrinsics = intrinsics
+        self.width, self.height = int(intrinsics.width), int(intrinsics.height)
+        self.light_position_camera = np.asarray(light_position_camera, dtype=np.float32)
+        self.ambient, self.diffuse, self.specular, self.shininess = ambient, diffuse, specular, shininess
+        self.smooth_normals, self.crease_deg = smooth_normals, crease_deg
+        self.first_part_id = int(first_part_id)
+        self.n_threads = int(n_threads)  # 0: Open3D's default (all cores)
+        self._parts: list[_Part] = []
+        self._K = np.asarray(intrinsics.K, dtype=np.float64)
+        self._D = np.asarray(intrinsics.D, dtype=np.float64).reshape(-1)
+        self._distorted = bool(np.any(self._D != 0))
+        self._dirs = self._ray_directions()  # (H*W, 3) float32, z = 1
+        self._inv_dir_len = (1.0 / np.linalg.norm(self._dirs, axis=1)).astype(np.float32)
+        # Normalised-plane box covering the image (plus a margin): hull polygons are clipped to it so
+        # that points near the camera plane (huge x/z) never reach the integer polygon filler.
+        nx, ny = self._dirs[:, 0], self._dirs[:, 1]
+        pad_x = 4.0 * (nx.max() - nx.min()) / self.width
+        pad_y = 4.0 * (ny.max() - ny.min()) / self.height
+        self._nbox_lo = np.array([nx.min() - pad_x, ny.min() - pad_y])
+        self._nbox_hi = np.array([nx.max() + pad_x, ny.max() + pad_y])
+
+    # ------------------------------------------------------------------ building
+
+    def _ray_directions(self) -> np.ndarray:
+        u, v = np.meshgrid(np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64))
+        if self._distorted:
+            pix = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+            und = cv2.undistortPointsIter(pix, self._K, self._D, None, None,
+                                          (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10))
+            xy = und.reshape(-1, 2)
+        else:
+            xy = np.stack([(u.ravel() - self._K[0, 2]) / self._K[0, 0], (v.ravel() - self._K[1, 2]) / self._K[1, 1]],
+                          axis=1)
+        return np.column_stack([xy, np.ones(len(xy))]).astype(np.float32)
+
+    @property
+    def part_names(self) -> dict[int, str]:
+        """Part id -> name."""
+        return {self.first_part_id + i: p.name for i, p in enumerate(self._parts)}
+
+    def add_part(self, name: str, vertices: np.ndarray, triangles: np.ndarray,
+                 color_rgb: Sequence[float] | np.ndarray = (0.7, 0.7, 0.7)) -> int:
+        """Add a rigid part given in its own frame (metres); returns its part id.
+
+        ``color_rgb`` is (3,) or per-triangle (T, 3), floats in [0, 1] (integer arrays: 0..255).
+        """
+        vertices = np.asarray(vertices, dtype=np.float64)
+        triangles = np.asarray(triangles, dtype=np.int64)
+        if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) < 3:
+            raise ValueError(f"part {name!r}: vertices must be (V>=3, 3), got {vertices.shape}")
+        if triangles.ndim != 2 or triangles.shape[1] != 3 or len(triangles) == 0:
+            raise ValueError(f"part {name!r}: triangles must be (T>=1, 3), got {triangles.shape}")
+        if triangles.min() < 0 or triangles.max() >= len(vertices):
+            raise ValueError(f"part {name!r}: triangle index out of range")
+        scene = o3d.t.geometry.RaycastingScene(nthreads=self.n_threads)
+        scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
+                            o3d.core.Tensor(triangles.astype(np.uint32)))
+        v = vertices[triangles]
+        fn = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)
+        corner = _corner_normals(vertices, triangles, self.crease_deg) if self.smooth_normals else None
+        pts, edges, planes = _hull(vertices)
+        self._parts.append(_Part(name=name, scene=scene, hull_points=pts, hull_edges=edges, hull_planes=planes,
+                                 face_normals=fn.astype(np.float32), corner_normals=corner,
+                                 color=_as_color(color_rgb, len(triangles))))
+        return self.first_part_id + len(self._parts) - 1
+
+    def add_urdf(self, urdf_path: str | Path, max_triangles: int = DEFAULT_MAX_TRIANGLES,
+                 cache_dir: str | Path | None = None,
+                 color_rgb: Sequence[float] | None = None) -> dict[str, list[int]]:
+        """Add every visual of a URDF (one part each, in its link frame); returns link -> part ids.
+
+        ``color_rgb`` overrides all URDF/mesh colours (e.g. to tint an exoskeleton).
+        Pose parts with :func:`part_poses_from_links`.
+        """
+        link_parts: dict[str, list[int]] = {}
+        for i, vis in enumerate(load_visuals(urdf_path, max_triangles=max_triangles, cache_dir=cache_dir)):
+            if color_rgb is not None:
+                color = color_rgb
+            else:
+                color = vis.face_colors_rgb if vis.face_colors_rgb is not None else vis.color_rgb
+            pid = self.add_part(f"{vis.link}/{vis.name or i}", vis.vertices_link, vis.triangles, color)
+            link_parts.setdefault(vis.link, []).append(pid)
+        return link_parts
+
+    # ------------------------------------------------------------------ rendering
+
+    def _candidate_pixels(self, part: _Part, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float] | None:
+        """Flat pixel indices where the part may appear, and its nearest z; None if it cannot."""
+        P = part.hull_points @ R.T + t
+        z = P[:, 2]
+        if z.max() <= NEAR_M:
+            return None
+        o_part = -R.T @ t
+        if np.all(part.hull_planes[:, :3] @ o_part + part.hull_planes[:, 3] <= 1e-9):
+            # The camera is inside the hull: the part can be anywhere in the image.
+            return np.arange(self.width * self.height), NEAR_M
+        if z.min() <= NEAR_M:
+            # Clip the hull with the near plane: keep the points in front plus the edge crossings.
+            a, b = part.hull_edges[:, 0], part.hull_edges[:, 1]
+            cross = (z[a] - NEAR_M) * (z[b] - NEAR_M) < 0
+            s = (NEAR_M - z[a][cross]) / (z[b][cross] - z[a][cross])
+            P = np.concatenate([P[z > NEAR_M], P[a][cross] + s[:, None] * (P[b][cross] - P[a][cross])])
+        z_near = max(float(P[:, 2].min()), NEAR_M)
+        n = (P[:, :2] / P[:, 2:3]).astype(np.float32)
+        poly = cv2.convexHull(n).reshape(-1, 2).astype(np.float64)
+        poly = _clip_polygon(poly, self._nbox_lo, self._nbox_hi)
+        if len(poly) < 3:
+            return None
+        if self._distorted:
+            # Distortion bends straight edges: densify them before mapping to pixels.
+            q = np.roll(poly, -1, axis=0)
+            s = np.linspace(0.0, 1.0, 16, endpoint=False)
+            poly = (poly[:, None, :] + s[None, :, None] * (q - poly)[:, None, :]).reshape(-1, 2)
+            pts3 = np.column_stack([poly, np.ones(len(poly))])
+            uv, _ = cv2.projectPoints(pts3, np.zeros(3), np.zeros(3), self._K, self._D)
+            uv = uv.reshape(-1, 2)
+        else:
+            uv = poly * np.array([self._K[0, 0], self._K[1, 1]]) + np.array([self._K[0, 2], self._K[1, 2]])
+        u0 = max(int(np.floor(uv[:, 0].min())) - 1, 0)
+        v0 = max(int(np.floor(uv[:, 1].min())) - 1, 0)
+        u1 = min(int(np.ceil(uv[:, 0].max())) + 2, self.width)
+        v1 = min(int(np.ceil(uv[:, 1].max())) + 2, self.height)
+        if u0 >= u1 or v0 >= v1:
+            return None
+        mask = np.zeros((v1 - v0, u1 - u0), np.uint8)
+        shift = 4
+        pts = np.round((uv - [u0, v0]) * (1 << shift)).astype(np.int32)
+        cv2.fillPoly(mask, [pts], 1, lineType=cv2.LINE_8, shift=shift)
+        # Dilate by one pixel: fillPoly tests pixel centres, a ray may still graze the edge pixel.
+        mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
+        ys, xs = np.nonzero(mask)
+        return (ys + v0) * self.width + (xs + u0), z_near
+
+    def render(self, part_poses_camera: Mapping[int, np.ndarray], *, shade: bool = True) -> RenderResult:
+        """Render the parts in ``part_poses_camera`` (part id -> T_camera_part 4x4); others are hidden.
+
+        ``shade=False`` skips normals and colour (depth, ids and mask only; faster).
+        Not thread-safe: use one Renderer per thread/process.
+        """
+        H, W = self.height, self.width
+        n_pix = H * W
+        depth = np.full(n_pix, np.inf, np.float32)
+        pid = np.full(n_pix, -1, np.int32)
+        jobs = []
+        for part_id, T in part_poses_camera.items():
+            k = int(part_id) - self.first_part_id
+            if not 0 <= k < len(self._parts):
+                raise KeyError(f"unknown part id {part_id} (this renderer has {self.part_names})")
+            T = np.asarray(T, dtype=np.float64)
+            R, t = T[:3, :3], T[:3, 3]
+            cand = self._candidate_pixels(self._parts[k], R, t)
+            if cand is not None:
+                jobs.append((cand[1], k, R, t, cand[0]))
+        jobs.sort(key=lambda j: j[0])  # near to far, so the occlusion skip below prunes the most
+        written = []
+        for z_near, k, R, t, pix in jobs:
+            pix = pix[depth[pix] > z_near]  # already covered by something nearer than this part can be
+            if pix.size == 0:
+                continue
+            rays = np.empty((pix.size, 6), np.float32)
+            rays[:, :3] = -(R.T @ t)
+            rays[:, 3:] = self._dirs[pix] @ R.astype(np.float32)  # row-vector form of R^T d
+            hit = self._parts[k].scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.n_threads)
+            t_hit = hit["t_hit"].numpy()  # parametric along d whose z is 1 in camera frame -> z-depth
+            closer = t_hit < depth[pix]
+            if not closer.any():
+                continue
+            idx = pix[closer]
+            depth[idx] = t_hit[closer]
+            pid[idx] = k + self.first_part_id
+            if shade:
+                written.append((k, R, idx, hit["primitive_ids"].numpy()[closer], hit["primitive_uvs"].numpy()[closer]))
+        normal = np.zeros((n_pix, 3), np.float32)
+        rgb = np.zeros((n_pix, 3), np.uint8)
+        if written:
+            self._shade(written, depth, pid, normal, rgb)
+        depth[pid < 0] = 0.0
+        return RenderResult(depth_m=depth.reshape(H, W), part_id=pid.reshape(H, W),
+                            normal_camera=normal.reshape(H, W, 3), rgb=rgb.reshape(H, W, 3))
+
+    def _shade(self, written: list, depth: np.ndarray, pid: np.ndarray, normal: np.ndarray, rgb: np.ndarray) -> None:
+        """Normals (camera frame, facing the camera) and Blinn-Phong colour for the visible pixels."""
+        all_idx, all_n, all_c, all_d = [], [], [], []
+        for k, R, idx, prim, uv in written:
+            own = pid[idx] == k + self.first_part_id  # not overwritten later by a nearer part
+            if not own.any():
+                continue
+            part = self._parts[k]
+            idx, tri, uv = idx[own], prim[own], uv[own]
+            Rt = R.T.astype(np.float32)
+            d = self._dirs[idx]
+            n_geo = np.take(part.face_normals, tri, axis=0) @ Rt
+            if part.corner_normals is not None:
+                w = np.empty((idx.size, 3), np.float32)  # Embree barycentrics: p = (1-u-v) v0 + u v1 + v v2
+                w[:, 1:] = uv
+                w[:, 0] = 1.0 - uv[:, 0] - uv[:, 1]
+                n = np.einsum("nkj,nk->nj", np.take(part.corner_normals, tri, axis=0), w) @ Rt
+            else:
+                n = n_geo
+            # Open meshes and inward-wound files show back faces: flip those to face the camera.
+            n[np.einsum("ij,ij->i", n_geo, d) > 0] *= -1.0
+            all_idx.append(idx)
+            all_n.append(n)
+            all_d.append(d)
+            all_c.append(np.take(part.color, tri, axis=0) if part.color.ndim == 2
+                         else np.broadcast_to(part.color, (idx.size, 3)))
+        if not all_idx:
+            return
+        idx = np.concatenate(all_idx)
+        n = _normalized(np.concatenate(all_n))
+        albedo = np.concatenate(all_c)
+        d = np.concatenate(all_d)
+        p = d * depth[idx, None]  # camera-frame hit points (dirs have z = 1)
+        to_light = _normalized(self.light_position_camera - p)
+        half = _normalized(to_light - d * self._inv_dir_len[idx, None])  # light + eye directions
+        lambert = np.clip(np.einsum("ij,ij->i", n, to_light), 0.0, 1.0)
+        spec = _power(np.clip(np.einsum("ij,ij->i", n, half), 0.0, 1.0), self.shininess)
+        spec *= lambert > 0
+        color = albedo * (self.ambient + self.diffuse * lambert)[:, None]
+        color += (self.specular * spec)[:, None]
+        normal[idx] = n
+        rgb[idx] = np.clip(color * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _normalized(v: np.ndarray) -> np.ndarray:
+    """Rows of ``v`` scaled to unit length (zero rows stay zero)."""
+    length = np.sqrt(np.einsum("ij,ij->i", v, v))
+    return v / np.maximum(length, 1e-12)[:, None]
+
+
+def _power(x: np.ndarray, exponent: float) -> np.ndarray:
+    """``x ** exponent``, by repeated squaring for integer exponents (several times faster)."""
+    e = int(exponent)
+    if e != exponent or not 0 < e <= 1024:
+        return x**exponent
+    out, base = None, x
+    while e:
+        if e & 1:
+            out = base if out is None else out * base
+        e >>= 1
+        if e:
+            base = base * base
+    return out.copy() if out is x else out
+
+
+def part_poses_from_links(link_parts: Mapping[str, Sequence[int]], T_camera_base: np.ndarray,
+                          link_poses: Mapping[str, np.ndarray], frame: int | None = None,
+                          strict: bool = True) -> dict[int, np.ndarray]:
+    """Part poses for :meth:`Renderer.render` from FK link poses: ``T_camera_part = T_camera_base @ T_base_link``.
+
+    ``link_poses`` maps link -> T_base_link (4, 4), or (N, 4, 4) with ``frame`` selecting one.
+    A link with visuals missing from ``link_poses`` raises KeyError unless ``strict=False`` (then its
+    parts are hidden).
+    """
+    T_camera_base = np.asarray(T_camera_base, dtype=np.float64)
+    out: dict[int, np.ndarray] = {}
+    for link, ids in link_parts.items():
+        if link not in link_poses:
+            if strict:
+                raise KeyError(f"no pose for link {link!r} (have {sorted(link_poses)})")
+            continue
+        T_base_link = np.asarray(link_poses[link], dtype=np.float64)
+        if T_base_link.ndim == 3:
+            if frame is None:
+                raise ValueError(f"link {link!r} has {len(T_base_link)} poses; pass frame=")
+            T_base_link = T_base_link[frame]
+        T_camera_link = T_camera_base @ T_base_link
+        for i in ids:
+            out[int(i)] = T_camera_link
+    return out
+
+
+def composite(results: Sequence[RenderResult]) -> RenderResult:
+    """Combine renders of the same camera by nearest depth (ids are kept as each renderer gave them)."""
+    if not results:
+        raise ValueError("composite() needs at least one RenderResult")
+    shape = results[0].depth_m.shape
+    for r in results:
+        if r.depth_m.shape != shape:
+            raise ValueError(f"cannot composite renders of shapes {shape} and {r.depth_m.shape}")
+    if len(results) == 1:
+        return results[0]
+    z = np.stack([np.where(r.depth_m > 0, r.depth_m, np.inf) for r in results])
+    best = np.argmin(z, axis=0)[None]  # (1, H, W): index of the nearest render per pixel
+
+    def take(stack: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(stack, best.reshape(best.shape + (1,) * (stack.ndim - 3)), axis=0)[0]
+
+    return RenderResult(
+        depth_m=take(np.stack([r.depth_m for r in results])),
+        part_id=take(np.stack([r.part_id for r in results])),
+        normal_camera=take(np.stack([r.normal_camera for r in results])),
+        rgb=take(np.stack([r.rgb for r in results])),
+    )

@@ -1,0 +1,399 @@
+"""Read every ``<visual>`` of a URDF into triangle meshes expressed in their link's frame.
+
+We parse the XML ourselves because pytorch-kinematics (used for FK) keeps only the first visual of
+each link, and because the renderer needs colours, scales and primitive shapes that FK libraries
+drop. Each returned :class:`Visual` already has the visual's ``<origin>`` and the mesh ``scale``
+applied, so the renderer only needs ``T_camera_link`` to place it.
+
+Meshes are loaded with trimesh (OBJ / STL / DAE; DAE needs the optional ``pycollada`` package),
+decimated with Open3D's quadric decimation when heavier than ``max_triangles``, and cached on disk
+(keyed by the file's SHA-256 and the target) so the second load of a robot is fast.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import logging
+import os
+import tempfile
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from schemas.errors import InputError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MAX_TRIANGLES = 8000
+"""Per-visual triangle budget. Ray casting cost grows only logarithmically with triangles, so this
+mostly bounds load/BVH-build time and memory; 8k keeps the Rizon 4 links (5-7k) untouched."""
+
+DEFAULT_COLOR_RGB = np.array([0.7, 0.7, 0.7])
+"""Colour of a visual that has neither a URDF material nor colours in its mesh file."""
+
+CACHE_ENV = "AIREXO_MESH_CACHE"
+"""Environment variable that overrides the mesh cache folder."""
+
+_CACHE_VERSION = 1  # bump when the cached content or processing changes
+_MESH_SUFFIXES = (".obj", ".stl", ".dae")
+
+
+@dataclass(frozen=True)
+class Visual:
+    """One ``<visual>`` element as a triangle mesh in its link's frame.
+
+    ``vertices_link`` are metres in the link frame (``<origin>`` and ``scale`` applied);
+    ``color_rgb`` is the visual's colour in [0, 1]; ``face_colors_rgb`` (T, 3) in [0, 1] is set only
+    when the colour comes from the mesh file and differs between faces.
+    """
+
+    link: str
+    vertices_link: np.ndarray  # (V, 3) float64, metres, link frame
+    triangles: np.ndarray  # (T, 3) int32
+    color_rgb: np.ndarray  # (3,) float64 in [0, 1]
+    source: str  # mesh path, or "box" / "cylinder" / "sphere"
+    name: str | None = None
+    face_colors_rgb: np.ndarray | None = None  # (T, 3) float64 in [0, 1]
+
+
+def default_cache_dir() -> Path:
+    """``$AIREXO_MESH_CACHE`` if set, else ``~/.cache/airexo/meshes``."""
+    env = os.environ.get(CACHE_ENV)
+    return Path(env) if env else Path.home() / ".cache" / "airexo" / "meshes"
+
+
+# ----------------------------------------------------------------------------------------------
+# Small geometry helpers
+
+
+def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
+    """URDF roll-pitch-yaw (fixed axes X, then Y, then Z) to a rotation matrix ``Rz @ Ry @ Rx``."""
+    r, p, y = (float(a) for a in rpy)
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+def origin_to_matrix(xyz: np.ndarray, rpy: np.ndarray) -> np.ndarray:
+    """4x4 transform from a URDF ``<origin xyz rpy>``."""
+    T = np.eye(4)
+    T[:3, :3] = rpy_to_matrix(rpy)
+    T[:3, 3] = xyz
+    return T
+
+
+def _floats(text: str | None, n: int, default: tuple[float, ...] | None, *, file: Path, key: str) -> np.ndarray:
+    """Parse ``n`` whitespace-separated numbers; ``default`` when absent (None: the value is required)."""
+    if text is None:
+        if default is None:
+            raise InputError("missing required attribute", file=file, key=key)
+        return np.array(default, dtype=np.float64)
+    try:
+        values = np.array([float(t) for t in text.split()], dtype=np.float64)
+    except ValueError:
+        raise InputError(f"expected {n} numbers, got {text!r}", file=file, key=key) from None
+    if n == 3 and values.size == 1:  # scale="0.001" is accepted by ROS tools as a uniform scale
+        values = np.repeat(values, 3)
+    if values.size != n or not np.all(np.isfinite(values)):
+        raise InputError(f"expected {n} finite numbers, got {text!r}", file=file, key=key)
+    return values
+
+
+def _parse_origin(elem: ET.Element | None, *, file: Path, key: str) -> np.ndarray:
+    if elem is None:
+        return np.eye(4)
+    xyz = _floats(elem.get("xyz"), 3, (0.0, 0.0, 0.0), file=file, key=f"{key}.origin.xyz")
+    rpy = _floats(elem.get("rpy"), 3, (0.0, 0.0, 0.0), file=file, key=f"{key}.origin.rpy")
+    return origin_to_matrix(xyz, rpy)
+
+
+def _material_color(elem: ET.Element, *, file: Path, key: str) -> np.ndarray | None:
+    color = elem.find("color")
+    if color is None or color.get("rgba") is None:
+        return None
+    rgba = _floats(color.get("rgba"), 4, (0.7, 0.7, 0.7, 1.0), file=file, key=f"{key}.color.rgba")
+    return np.clip(rgba[:3], 0.0, 1.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Mesh files
+
+
+def resolve_mesh_path(filename: str, urdf_path: Path) -> Path:
+    """Find a mesh named in a URDF: relative to the URDF, ``file://``, or ``package://pkg/rel``.
+
+    ``package://`` is resolved best-effort without ROS: ``rel`` next to the URDF, then ``pkg/rel`` in
+    the URDF's folder or any folder above it, then in ``$ROS_PACKAGE_PATH`` entries.
+    """
+    base = urdf_path.parent
+    candidates: list[Path] = []
+    if filename.startswith("file://"):
+        candidates.append(Path(filename[len("file://"):]))
+    elif filename.startswith("package://"):
+        rest = filename[len("package://"):]
+        pkg, _, rel = rest.partition("/")
+        candidates.append(base / rel)
+        for folder in (base, *base.parents):
+            candidates.append(folder / pkg / rel)
+            if folder.name == pkg:
+                candidates.append(folder / rel)
+        for root in filter(None, os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep)):
+            candidates.extend([Path(root) / pkg / rel, Path(root) / rel])
+    else:
+        p = Path(filename)
+        candidates.append(p if p.is_absolute() else base / p)
+    for c in candidates:
+        if c.is_file():
+            return c
+    raise InputError(f"mesh {filename!r} not found (looked at {', '.join(str(c) for c in candidates[:4])})",
+                     file=urdf_path)
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _trimesh_load(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Vertices (file units), triangles, and per-face colours (None when the file has none)."""
+    import trimesh
+
+    suffix = path.suffix.lower()
+    if suffix not in _MESH_SUFFIXES:
+        raise InputError(f"unsupported mesh format {suffix!r} (expected OBJ, STL or DAE)", file=path)
+    if suffix == ".dae" and importlib.util.find_spec("collada") is None:
+        raise InputError("DAE (COLLADA) meshes need the 'pycollada' package, which is not installed "
+                         "(pip install pycollada), or convert the mesh to OBJ/STL", file=path)
+    try:
+        loaded = trimesh.load(str(path), process=True)
+    except Exception as exc:  # trimesh raises many types for broken files
+        raise InputError(f"cannot read mesh: {exc}", file=path) from None
+    # A multi-material OBJ or a DAE comes back as a Scene; dump() applies the node transforms.
+    geoms = loaded.dump() if isinstance(loaded, trimesh.Scene) else [loaded]
+    geoms = [g for g in geoms if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+    if not geoms:
+        raise InputError("mesh file has no triangles", file=path)
+    verts, tris, colors, any_color = [], [], [], False
+    offset = 0
+    for g in geoms:
+        verts.append(np.asarray(g.vertices, dtype=np.float64))
+        tris.append(np.asarray(g.faces, dtype=np.int64) + offset)
+        offset += len(g.vertices)
+        c = _trimesh_face_colors(g)
+        any_color |= c is not None
+        colors.append(c if c is not None else np.tile(DEFAULT_COLOR_RGB, (len(g.faces), 1)))
+    face_colors = np.concatenate(colors) if any_color else None
+    return np.concatenate(verts), np.concatenate(tris).astype(np.int32), face_colors
+
+
+def _trimesh_face_colors(g) -> np.ndarray | None:
+    """(T, 3) in [0, 1] from a trimesh's material or colour visuals, None if it has no colour."""
+    vis = g.visual
+    kind = getattr(vis, "kind", None)
+    if kind == "texture" and getattr(vis, "material", None) is not None:
+        mat = vis.material
+        # SimpleMaterial has .diffuse, PBRMaterial .baseColorFactor; main_color covers both.
+        rgba = np.asarray(getattr(mat, "main_color", [178, 178, 178, 255]), dtype=np.float64)
+        return np.tile(rgba[:3] / 255.0, (len(g.faces), 1))
+    if kind in ("face", "vertex"):
+        return np.asarray(vis.face_colors, dtype=np.float64)[:, :3] / 255.0
+    return None
+
+
+def decimate(vertices: np.ndarray, triangles: np.ndarray, max_triangles: int) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric decimation (Open3D) down to at most ``max_triangles``; unchanged if already lighter."""
+    if len(triangles) <= max_triangles:
+        return vertices, triangles
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+    # STL files are triangle soups; without shared vertices the quadrics cannot collapse edges.
+    mesh.remove_duplicated_vertices()
+    mesh.remove_degenerate_triangles()
+    simple = mesh.simplify_quadric_decimation(target_number_of_triangles=int(max_triangles))
+    simple.remove_degenerate_triangles()
+    simple.remove_unreferenced_vertices()
+    return np.asarray(simple.vertices, dtype=np.float64), np.asarray(simple.triangles, dtype=np.int32)
+
+
+def _transfer_face_colors(src_v: np.ndarray, src_t: np.ndarray, src_c: np.ndarray, dst_v: np.ndarray,
+                          dst_t: np.ndarray) -> np.ndarray:
+    """Colour each decimated face like the nearest original face (decimation drops face colours)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(src_v.astype(np.float32)), o3d.core.Tensor(src_t.astype(np.uint32)))
+    centroids = dst_v[dst_t].mean(axis=1).astype(np.float32)
+    prim = scene.compute_closest_points(o3d.core.Tensor(centroids))["primitive_ids"].numpy()
+    return src_c[prim.astype(np.int64)]
+
+
+def load_mesh(path: str | Path, max_triangles: int = DEFAULT_MAX_TRIANGLES,
+              cache_dir: str | Path | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Load a mesh file (file units, no scale), decimated to ``max_triangles``, through the disk cache.
+
+    Returns ``(vertices (V,3) float64, triangles (T,3) int32, face_colors_rgb (T,3) | None)``.
+    The cache is keyed by the file's SHA-256 and the target, so an edited mesh is never served stale;
+    an unwritable cache folder only costs speed.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("mesh file not found", file=path)
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    key = f"v{_CACHE_VERSION}_{_file_sha256(path)}_t{int(max_triangles)}.npz"
+    cached = cache / key
+    if cached.is_file():
+        try:
+            with np.load(cached) as z:
+                colors = z["face_colors"] if "face_colors" in z.files else None
+                return z["vertices"].astype(np.float64), z["triangles"].astype(np.int32), colors
+        except Exception as exc:  # a truncated or foreign file: rebuild it
+            log.warning("ignoring unreadable mesh cache %s: %s", cached, exc)
+    v, t, c = _trimesh_load(path)
+    v2, t2 = decimate(v, t, max_triangles)
+    if c is not None:
+        c = c if t2 is t else _transfer_face_colors(v, t, c, v2, t2)
+    _write_cache(cached, v2, t2, c)
+    return v2, t2, c
+
+
+def _write_cache(cached: Path, v: np.ndarray, t: np.ndarray, c: np.ndarray | None) -> None:
+    arrays = {"vertices": v, "triangles": t}
+    if c is not None:
+        arrays["face_colors"] = c
+    try:
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        # Write then rename: several workers may load the same robot at once.
+        fd, tmp = tempfile.mkstemp(dir=cached.parent, suffix=".npz.tmp")
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, cached)
+    except OSError as exc:
+        log.warning("mesh cache %s not writable (%s); meshes will be reloaded each time", cached.parent, exc)
+
+
+# ----------------------------------------------------------------------------------------------
+# Primitives
+
+
+def _primitive(geom: ET.Element, *, file: Path, key: str) -> tuple[np.ndarray, np.ndarray, str] | None:
+    import trimesh
+
+    box, cyl, sph = geom.find("box"), geom.find("cylinder"), geom.find("sphere")
+    if box is not None:
+        size = _floats(box.get("size"), 3, None, file=file, key=f"{key}.box.size")
+        m = trimesh.creation.box(extents=size)
+        return np.asarray(m.vertices), np.asarray(m.faces), "box"
+    if cyl is not None:
+        r = _floats(cyl.get("radius"), 1, None, file=file, key=f"{key}.cylinder.radius")[0]
+        length = _floats(cyl.get("length"), 1, None, file=file, key=f"{key}.cylinder.length")[0]
+        # URDF cylinders are centred on the origin with their axis along z, as trimesh's are.
+        m = trimesh.creation.cylinder(radius=r, height=length, sections=32)
+        return np.asarray(m.vertices), np.asarray(m.faces), "cylinder"
+    if sph is not None:
+        r = _floats(sph.get("radius"), 1, None, file=file, key=f"{key}.sphere.radius")[0]
+        m = trimesh.creation.icosphere(subdivisions=3, radius=r)
+        return np.asarray(m.vertices), np.asarray(m.faces), "sphere"
+    return None
+
+
+# ----------------------------------------------------------------------------------------------
+# URDF
+
+
+def load_visuals(urdf_path: str | Path, max_triangles: int = DEFAULT_MAX_TRIANGLES,
+                 cache_dir: str | Path | None = None) -> list[Visual]:
+    """Every ``<visual>`` of every link of a URDF, in document order, as meshes in the link frame.
+
+    Colour: the visual's URDF material (inline ``<color>`` or a named robot-level material, which may
+    be defined anywhere in the file), else the mesh file's own colours, else light grey.
+    ``max_triangles`` is per visual. Raises :class:`InputError` for unreadable files or bad values.
+    """
+    urdf_path = Path(urdf_path)
+    if not urdf_path.is_file():
+        raise InputError("URDF file not found", file=urdf_path)
+    try:
+        root = ET.parse(urdf_path).getroot()
+    except ET.ParseError as exc:
+        raise InputError(f"not valid XML: {exc}", file=urdf_path) from None
+    if root.tag != "robot":
+        raise InputError(f"root element is <{root.tag}>, expected <robot>", file=urdf_path)
+
+    named_colors: dict[str, np.ndarray] = {}
+    # Robot-level definitions first, then named inline ones (urdfdom also registers those).
+    for mat in [*root.findall("material"), *root.iter("material")]:
+        name, color = mat.get("name"), _material_color(mat, file=urdf_path, key=f"material {mat.get('name')}")
+        if name and color is not None:
+            named_colors.setdefault(name, color)
+
+    visuals: list[Visual] = []
+    for link in root.findall("link"):
+        link_name = link.get("name")
+        if not link_name:
+            raise InputError("link without a name", file=urdf_path)
+        for i, vis in enumerate(link.findall("visual")):
+            key = f"link {link_name} visual {i}"
+            visuals.append(_load_visual(vis, link_name, named_colors, urdf_path=urdf_path, key=key,
+                                        max_triangles=max_triangles, cache_dir=cache_dir))
+    return visuals
+
+
+def _load_visual(vis: ET.Element, link_name: str, named_colors: dict[str, np.ndarray], *, urdf_path: Path,
+                 key: str, max_triangles: int, cache_dir: str | Path | None) -> Visual:
+    T_link_visual = _parse_origin(vis.find("origin"), file=urdf_path, key=key)
+    geom = vis.find("geometry")
+    if geom is None:
+        raise InputError("visual without <geometry>", file=urdf_path, key=key)
+    face_colors = None
+    scale = np.ones(3)
+    mesh = geom.find("mesh")
+    if mesh is not None:
+        filename = mesh.get("filename")
+        if not filename:
+            raise InputError("mesh without a filename", file=urdf_path, key=key)
+        mesh_path = resolve_mesh_path(filename, urdf_path)
+        v, t, face_colors = load_mesh(mesh_path, max_triangles, cache_dir)
+        scale = _floats(mesh.get("scale"), 3, (1.0, 1.0, 1.0), file=urdf_path, key=f"{key}.mesh.scale")
+        source = str(mesh_path)
+    else:
+        prim = _primitive(geom, file=urdf_path, key=key)
+        if prim is None:
+            raise InputError("geometry is none of mesh/box/cylinder/sphere", file=urdf_path, key=key)
+        v, t, source = prim
+    t = np.asarray(t, dtype=np.int32)
+    if np.prod(scale) < 0:  # a mirroring scale flips the winding; keep normals pointing outwards
+        t = t[:, ::-1].copy()
+    v_link = (np.asarray(v, dtype=np.float64) * scale) @ T_link_visual[:3, :3].T + T_link_visual[:3, 3]
+
+    color = None
+    mat = vis.find("material")
+    if mat is not None:
+        color = _material_color(mat, file=urdf_path, key=f"{key}.material")
+        if color is None and mat.get("name") in named_colors:
+            color = named_colors[mat.get("name")]
+    if color is not None:
+        face_colors = None  # the URDF's explicit material wins over the mesh file's colours
+    elif face_colors is not None:
+        color = face_colors.mean(axis=0)
+        if np.allclose(face_colors, face_colors[0], atol=1e-6):
+            color, face_colors = face_colors[0], None
+    else:
+        color = DEFAULT_COLOR_RGB.copy()
+    return Visual(link=link_name, vertices_link=v_link, triangles=t, color_rgb=np.asarray(color, dtype=np.float64),
+                  source=source, name=vis.get("name"), face_colors_rgb=face_colors)
+
+
+def group_by_link(visuals: list[Visual]) -> dict[str, list[Visual]]:
+    """Visuals per link name, links in first-appearance order."""
+    out: dict[str, list[Visual]] = {}
+    for v in visuals:
+        out.setdefault(v.link, []).append(v)
+    return out

@@ -1,0 +1,130 @@
+"""Render the sample's frames in both domains with ``render.Renderer`` (Open3D ray casting on the CPU).
+
+Recorded (human) domain: workspace + toys + exoskeleton arms + operator's arms.
+Robot domain (ground truth, teleop): workspace + toys + robot arms.
+Reference: workspace + toys at rest.
+
+The static workspace (table, floor, wall, mounts, basket) never moves, so it is rendered once and
+textured once; each frame renders only the moving parts and composites them over it by depth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from render.renderer import Renderer, RenderResult, composite, part_poses_from_links
+from sample import human
+from sample.scene import Scene
+
+DYNAMIC_FIRST_ID = 1000
+"""Part ids of the moving parts start here (the static renderer's start at 0)."""
+
+
+@dataclass
+class DomainFrame:
+    """One clean (noise-free) render: shaded colour, z-depth, normals, and masks of interest."""
+
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth_m: np.ndarray  # (H, W) float32, 0 = nothing
+    normal_camera: np.ndarray  # (H, W, 3) float32
+    human_mask: np.ndarray  # (H, W) bool: operator + exoskeleton pixels (recorded domain), else all False
+    robot_mask: np.ndarray  # (H, W) bool: robot pixels (robot domain), else all False
+
+
+def _texture(name: str, xyz_world: np.ndarray) -> np.ndarray:
+    """Brightness factor (N,) of a procedural pattern at world points (N, 3): wood grain, floor tiles, wall."""
+    x, y, z = xyz_world[:, 0], xyz_world[:, 1], xyz_world[:, 2]
+    if name == "wood":
+        # Planks 14 cm wide along y, grain rings along x that wander a little.
+        plank = np.floor((x + 0.7) / 0.14)
+        grain = np.sin(2 * np.pi * (y * 9.0 + 0.6 * np.sin(x * 13.0 + plank * 1.7) + plank * 0.37))
+        seam = np.abs(((x + 0.7) / 0.14) % 1.0 - 0.5) > 0.485
+        return 1.0 + 0.06 * grain + 0.04 * np.sin(plank * 2.3) - 0.25 * seam
+    if name == "floor":
+        tile = (np.floor(x / 0.5) + np.floor(y / 0.5)) % 2
+        return 0.92 + 0.08 * tile
+    if name == "wall":
+        return 1.0 - 0.04 * np.clip(1.0 - z, 0.0, 1.0)
+    return np.ones_like(x)
+
+
+class SampleRenderer:
+    """All renderers of one session: the static workspace (rendered once) and every moving part."""
+
+    def __init__(self, scene: Scene, robot_urdf: str, exo_urdf: str) -> None:
+        self.scene = scene
+        K = scene.intrinsics.K
+        static = Renderer(scene.intrinsics, first_part_id=0)
+        static_ids: dict[int, np.ndarray] = {}
+        texture_of: dict[int, str] = {}
+        for obj in [*scene.static, scene.basket]:
+            pid = static.add_part(obj.name, *obj.mesh, obj.color_rgb)
+            static_ids[pid] = scene.T_camera_world @ obj.T_world_object
+            if obj.texture:
+                texture_of[pid] = obj.texture
+        bg = static.render(static_ids)
+        # Texture the workspace once: modulate its shaded colour by a pattern fixed in the world.
+        h, w = bg.depth_m.shape
+        rgb = bg.rgb.astype(np.float32)
+        vs, us = np.mgrid[0:h, 0:w]
+        T_world_camera = np.linalg.inv(scene.T_camera_world)
+        for pid, name in texture_of.items():
+            sel = bg.part_id == pid
+            z = bg.depth_m[sel]
+            p_cam = np.stack([(us[sel] - K[0, 2]) / K[0, 0] * z, (vs[sel] - K[1, 2]) / K[1, 1] * z, z], axis=1)
+            p_world = p_cam @ T_world_camera[:3, :3].T + T_world_camera[:3, 3]
+            rgb[sel] *= _texture(name, p_world)[:, None]
+        self.background = RenderResult(depth_m=bg.depth_m, part_id=bg.part_id, normal_camera=bg.normal_camera,
+                                       rgb=np.clip(rgb, 0, 255).astype(np.uint8))
+
+        dyn = Renderer(scene.intrinsics, first_part_id=DYNAMIC_FIRST_ID)
+        self.dynamic = dyn
+        self.object_ids = {o.name: dyn.add_part(o.name, *o.mesh, o.color_rgb) for o in scene.objects}
+        self.exo_links: dict[str, dict[str, list[int]]] = {}
+        self.robot_links: dict[str, dict[str, list[int]]] = {}
+        self.human_ids: dict[str, dict[str, int]] = {}
+        for arm in scene.arms:
+            self.exo_links[arm] = dyn.add_urdf(exo_urdf)
+            self.robot_links[arm] = dyn.add_urdf(robot_urdf)
+            self.human_ids[arm] = {p.name: dyn.add_part(p.name, *p.mesh, p.color_rgb)
+                                   for p in human.human_arm_parts(arm)}
+        self._human_set = np.array(sorted({i for arm in scene.arms for ids in self.exo_links[arm].values()
+                                           for i in ids} | {i for arm in scene.arms
+                                                            for i in self.human_ids[arm].values()}))
+        self._robot_set = np.array(sorted({i for arm in scene.arms for ids in self.robot_links[arm].values()
+                                           for i in ids}))
+
+    def _objects(self, T_world_objects: dict[str, np.ndarray]) -> dict[int, np.ndarray]:
+        return {self.object_ids[name]: self.scene.T_camera_world @ T for name, T in T_world_objects.items()}
+
+    def _finish(self, poses: dict[int, np.ndarray], human_domain: bool, robot_domain: bool) -> DomainFrame:
+        res = composite([self.background, self.dynamic.render(poses)])
+        human_mask = np.isin(res.part_id, self._human_set) if human_domain else np.zeros(res.part_id.shape, bool)
+        robot_mask = np.isin(res.part_id, self._robot_set) if robot_domain else np.zeros(res.part_id.shape, bool)
+        return DomainFrame(rgb=res.rgb, depth_m=res.depth_m, normal_camera=res.normal_camera,
+                           human_mask=human_mask, robot_mask=robot_mask)
+
+    def render_recorded(self, T_world_objects: dict[str, np.ndarray], link_poses: dict[str, dict[str, np.ndarray]],
+                        human_poses_world: dict[str, dict[str, np.ndarray]]) -> DomainFrame:
+        """Human domain: exoskeleton at ``link_poses[arm]`` (T_base_link), operator parts at world poses."""
+        poses = self._objects(T_world_objects)
+        for arm in self.scene.arms:
+            poses.update(part_poses_from_links(self.exo_links[arm], self.scene.T_camera_base(arm), link_poses[arm]))
+            for name, T in human_poses_world[arm].items():
+                poses[self.human_ids[arm][name]] = self.scene.T_camera_world @ T
+        return self._finish(poses, human_domain=True, robot_domain=False)
+
+    def render_robot(self, T_world_objects: dict[str, np.ndarray],
+                     link_poses: dict[str, dict[str, np.ndarray]]) -> DomainFrame:
+        """Robot domain: the robot arms at ``link_poses[arm]`` (T_base_link per link)."""
+        poses = self._objects(T_world_objects)
+        for arm in self.scene.arms:
+            poses.update(part_poses_from_links(self.robot_links[arm], self.scene.T_camera_base(arm),
+                                               link_poses[arm]))
+        return self._finish(poses, human_domain=False, robot_domain=True)
+
+    def render_reference(self, T_world_objects: dict[str, np.ndarray]) -> DomainFrame:
+        """The empty workspace: toys at rest, nobody and nothing else."""
+        return self._finish(self._objects(T_world_objects), human_domain=False, robot_domain=False)

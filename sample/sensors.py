@@ -1,0 +1,142 @@
+"""RGB-D sensor effects applied to clean renders: colour noise, JPEG, depth noise that grows with distance, holes.
+
+The model follows what an Intel RealSense D4xx global camera hands a recorder: colour with
+signal-dependent noise (and JPEG artefacts when the rig stores compressed images); depth whose
+error grows with the square of the distance (stereo triangulation), holes along depth
+discontinuities (occlusion shadow to the left of near objects, since depth is computed from
+the left imager) and at grazing angles, a sprinkle of dropouts, and nothing beyond the range.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+RGB_READ_NOISE = 1.5
+"""Std (8-bit levels) of the signal-independent part of the colour noise."""
+RGB_SHOT_NOISE = 0.02
+"""Variance per 8-bit level of the signal-dependent (shot) part: sigma^2 = read^2 + shot * I."""
+
+DEPTH_NOISE_PER_M2 = 0.003
+"""Depth noise std = DEPTH_NOISE_PER_M2 * z^2 (m): 3 mm at 1 m, 12 mm at 2 m (D4xx-like)."""
+DEPTH_MIN_M = 0.2
+DEPTH_MAX_M = 6.0
+DEPTH_EDGE_REL = 0.03
+"""A jump to a neighbour of more than this fraction of the depth (and at least 2 cm) is a discontinuity."""
+DEPTH_SHADOW_PX = 3
+"""Width of the invalid band left of a near object's edge (occlusion shadow of the stereo pair)."""
+DEPTH_GRAZING_COS = 0.12
+"""Surfaces seen more obliquely than this (|cos| between ray and normal) give no reading."""
+DEPTH_DROPOUT_FRAC = 0.003
+JPEG_QUALITY = 90
+
+
+def add_rgb_noise(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Signal-dependent Gaussian noise and a small per-frame exposure wobble, back to uint8."""
+    img = rgb.astype(np.float32)
+    gain = np.float32(1.0 + rng.normal(0.0, 0.01))  # auto-exposure never settles exactly
+    sigma = np.sqrt(RGB_READ_NOISE**2 + RGB_SHOT_NOISE * img)
+    noisy = img * gain + sigma * rng.standard_normal(img.shape, dtype=np.float32)
+    return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
+    """JPEG bytes of an RGB image (what a rig's compressed image topic carries)."""
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def encode_png(rgb: np.ndarray) -> bytes:
+    """PNG bytes of an RGB image (lossless alternative on the compressed topic)."""
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def decode_image(data: bytes) -> np.ndarray:
+    """RGB uint8 image from JPEG/PNG bytes (what the pipeline will see)."""
+    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def depth_discontinuity_holes(depth_m: np.ndarray) -> np.ndarray:
+    """Pixels (H, W) bool on the far side of a depth discontinuity, widened into a stereo shadow."""
+    z = depth_m.astype(np.float32)
+    valid = z > 0
+    far_side = np.zeros(z.shape, dtype=bool)
+    # Compare with the four neighbours; mark the farther pixel of every jump (an empty pixel counts as far).
+    for axis in (0, 1):
+        a = z[:-1, :] if axis == 0 else z[:, :-1]
+        b = z[1:, :] if axis == 0 else z[:, 1:]
+        va = valid[:-1, :] if axis == 0 else valid[:, :-1]
+        vb = valid[1:, :] if axis == 0 else valid[:, 1:]
+        near = np.minimum(np.where(va, a, np.inf), np.where(vb, b, np.inf))
+        jump = np.abs(a - b) > np.maximum(0.02, DEPTH_EDGE_REL * near)
+        both = va & vb & jump
+        a_far = both & (a > b)
+        b_far = both & (b > a)
+        if axis == 0:
+            far_side[:-1, :] |= a_far
+            far_side[1:, :] |= b_far
+        else:
+            far_side[:, :-1] |= a_far
+            far_side[:, 1:] |= b_far
+    # The occlusion shadow extends to the left of the near surface's edge (left imager is the reference).
+    kernel = np.zeros((1, 2 * DEPTH_SHADOW_PX + 1), dtype=np.uint8)
+    kernel[0, DEPTH_SHADOW_PX:] = 1  # dilating with the right half pushes the band leftwards
+    shadow = cv2.dilate(far_side.astype(np.uint8), kernel) > 0
+    # Never shadow the near surface itself: only pixels that are clearly behind a close neighbour.
+    return shadow & valid & _behind_neighbour(z, valid)
+
+
+def _behind_neighbour(z: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Pixels farther than the nearest valid pixel within the shadow width to their right (plus margin)."""
+    inf = np.where(valid, z, np.inf)
+    nearest_right = inf.copy()
+    for k in range(1, DEPTH_SHADOW_PX + 2):
+        nearest_right[:, :-k] = np.minimum(nearest_right[:, :-k], inf[:, k:])
+    nearest_vert = np.minimum(np.vstack([inf[1:], inf[-1:]]), np.vstack([inf[:1], inf[:-1]]))
+    nearest = np.minimum(nearest_right, nearest_vert)
+    return z > nearest + np.maximum(0.02, DEPTH_EDGE_REL * nearest)
+
+
+def add_depth_noise(depth_m: np.ndarray, normal_camera: np.ndarray, K: np.ndarray,
+                    rng: np.random.Generator) -> np.ndarray:
+    """Noisy depth (H, W) float32 metres, 0 = no reading, from a clean render (0 = no hit).
+
+    Noise std grows as z^2; half of it is spatially smooth (stereo matching errors come in
+    patches), half per pixel. Holes: discontinuities (with shadow), grazing angles, dropouts, range.
+    """
+    h, w = depth_m.shape
+    z = depth_m.astype(np.float32)
+    valid = z > 0
+    sigma = DEPTH_NOISE_PER_M2 * z * z
+    white = rng.standard_normal((h, w), dtype=np.float32)
+    coarse = rng.standard_normal((h // 8 + 1, w // 8 + 1), dtype=np.float32)
+    smooth = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+    noisy = z + sigma * (0.7 * white + 0.7 * smooth)
+
+    holes = depth_discontinuity_holes(z)
+    # Grazing angle between the pixel's viewing ray ((u - cx) / fx, (v - cy) / fy, 1) and the surface.
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    rays = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)], axis=-1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    cos = np.abs(np.sum(rays * normal_camera.astype(np.float32), axis=-1))
+    holes |= valid & (cos < DEPTH_GRAZING_COS)
+    holes |= rng.random((h, w), dtype=np.float32) < DEPTH_DROPOUT_FRAC
+    holes |= (z < DEPTH_MIN_M) | (z > DEPTH_MAX_M)
+    out = np.where(valid & ~holes, noisy, 0.0).astype(np.float32)
+    return np.maximum(out, 0.0)
+
+
+def depth_to_16uc1(depth_m: np.ndarray) -> np.ndarray:
+    """Millimetres as uint16 (RealSense's native format); 0 stays 0 (no reading)."""
+    return np.clip(np.rint(depth_m * 1000.0), 0, 65535).astype(np.uint16)
+
+
+def depth_to_32fc1(depth_m: np.ndarray) -> np.ndarray:
+    """Metres as float32 with NaN for no reading (the other convention the contract allows)."""
+    return np.where(depth_m > 0, depth_m, np.nan).astype(np.float32)

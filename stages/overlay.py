@@ -1,0 +1,82 @@
+"""Image adaptor, step 4: composite the rendered robot onto the inpainted scene, respecting occlusion.
+
+The robot is drawn only where it is nearer to the camera than the scene (z-test against the scene
+depth: recorded depth outside the human region, the inpainter's background depth inside it). So an
+object between the camera and the robot -- a cup in front of the gripper -- stays in front, which
+the reference implementation gets wrong by pasting the robot over everything.
+
+Edges are feathered *inward* by ``feather_px``: the outermost robot pixels are blended with the
+scene, the scene is never blended with the black outside the render (which would leave a dark halo).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from stages.depth_adapt import robot_in_front
+
+
+@dataclass(frozen=True)
+class OverlayConfig:
+    """z_margin_mm: the robot wins a depth tie within this margin (contact); feather_px: edge softening."""
+
+    z_margin_mm: float = 5.0
+    feather_px: int = 1
+
+
+def bbox(mask: np.ndarray, pad: int = 0) -> tuple[slice, slice] | None:
+    """Row/column slices of the mask's bounding box grown by ``pad`` (None for an empty mask)."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    h, w = mask.shape
+    return (
+        slice(max(0, rows[0] - pad), min(h, rows[-1] + pad + 1)),
+        slice(max(0, cols[0] - pad), min(w, cols[-1] + pad + 1)),
+    )
+
+
+def feather_alpha(visible: np.ndarray, feather_px: int) -> np.ndarray:
+    """Alpha in [0, 1]: 1 inside, ramping down over ``feather_px`` pixels at the edge, 0 outside."""
+    a = visible.astype(np.float32)
+    if feather_px <= 0:
+        return a
+    k = 2 * feather_px + 1
+    blurred = cv2.blur(a, (k, k), borderType=cv2.BORDER_REPLICATE)
+    # map the blurred ramp so that a pixel whose whole window is robot stays exactly 1
+    return np.where(visible, np.clip(blurred, 0.0, 1.0), 0.0).astype(np.float32)
+
+
+def composite_robot(
+    scene_rgb: np.ndarray,
+    scene_depth_mm: np.ndarray,
+    robot_rgb: np.ndarray,
+    robot_depth_m: np.ndarray,
+    config: OverlayConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Draw the robot over the scene where it passes the z-test; returns (rgb uint8, robot-visible bool).
+
+    scene_rgb (H, W, 3) uint8 and scene_depth_mm (H, W) uint16 (0 = unknown: the robot wins there);
+    robot_rgb (H, W, 3) uint8 and robot_depth_m (H, W) float32 (0 = no robot) from the renderer.
+    """
+    cfg = config or OverlayConfig()
+    visible = robot_in_front(robot_depth_m, scene_depth_mm, cfg.z_margin_mm)
+    return composite_visible(scene_rgb, robot_rgb, visible, cfg.feather_px), visible
+
+
+def composite_visible(
+    scene_rgb: np.ndarray, robot_rgb: np.ndarray, visible: np.ndarray, feather_px: int = 1
+) -> np.ndarray:
+    """Blend ``robot_rgb`` over ``scene_rgb`` on the (already z-tested) ``visible`` pixels, edges feathered."""
+    out = np.array(scene_rgb, dtype=np.uint8, copy=True)
+    box = bbox(visible, pad=feather_px + 1)
+    if box is None:
+        return out
+    alpha = feather_alpha(visible[box], feather_px)[..., None]
+    blend = alpha * robot_rgb[box].astype(np.float32) + (1.0 - alpha) * out[box].astype(np.float32)
+    out[box] = np.clip(blend + 0.5, 0, 255).astype(np.uint8)
+    return out

@@ -1,0 +1,347 @@
+"""The visual adaptors chained: recorded RGB-D of a human in an exoskeleton -> pseudo-robot RGB-D.
+
+Per episode, two streaming passes over the frames (state is a fixed number of (H, W) images, so
+memory is flat in episode length; the outputs are written into caller-provided arrays, which may be
+memmaps):
+
+* **pre-pass**: the static background depth, the median of ``background_samples`` evenly spaced
+  frames with the rendered exoskeleton excluded (the reference depth where no sample is left);
+* **pass A** (exoskeleton render + :mod:`stages.masks`): the human/exoskeleton mask of every frame,
+  and the first-seen background (:class:`stages.inpaint.FirstSeen`) so the inpainter can also look
+  *forward* in time for pixels hidden since the first frame;
+* **pass B** (robot render + :mod:`stages.inpaint` + :mod:`stages.refine` + :mod:`stages.overlay`
+  + :mod:`stages.depth_adapt`): inpaint, harmonise the robot, z-test composite, adapt depth.
+
+The chain needs from the renderers only an :class:`ExoFrame` and a :class:`RobotFrame` per frame
+(see :class:`RenderSource`); :class:`EpisodeRenders` provides them from the episode's joints, the
+calibration and the URDFs with :mod:`render` and :mod:`kinematics`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal, Protocol
+
+import numpy as np
+
+from schemas.episode import IngestedEpisode, VisualEpisode
+from stages.depth_adapt import DepthConfig, ReferenceScene, adapt_depth, episode_reference_depth
+from stages.inpaint import FirstSeen, InpaintConfig, TemporalInpainter, visible_for_learning
+from stages.masks import HumanMasker, MaskConfig, PersonSegmenter, dilate, make_segmenter, static_background_depth
+from stages.overlay import OverlayConfig, composite_visible
+from stages.refine import make_refiner
+
+if TYPE_CHECKING:
+    from schemas.calibration import Calibration
+    from schemas.config import DatasetConfig
+
+
+@dataclass(frozen=True)
+class VisualConfig:
+    """Everything the visual chain can be told. Users mostly change ``refine`` and ``segmenter``.
+
+    refine: ``harmonise`` (default, classical), ``mask-only`` (flat silhouette), ``none`` (raw render).
+    segmenter: ``none`` (geometry only, default: fast and needs nothing), ``mediapipe``,
+        ``mediapipe+hands`` (bundled models), ``sam2:<checkpoint>`` (local SAM-2).
+    depth_fill: where the depth behind the human comes from: ``temporal`` (the inpainter's per-pixel
+        nearest visible frame) or ``reference`` (the paper's rule: first frame + empty workspace).
+    background_samples: frames used for the static background depth (bounded memory).
+    seed_links: exoskeleton links the hands hold (the handle is on ``link7`` of the builtin AirExo-2);
+        hands/arms are grown from there.
+    """
+
+    masks: MaskConfig = field(default_factory=MaskConfig)
+    inpaint: InpaintConfig = field(default_factory=InpaintConfig)
+    overlay: OverlayConfig = field(default_factory=OverlayConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    refine: str = "harmonise"
+    segmenter: str = "none"
+    depth_fill: Literal["temporal", "reference"] = "temporal"
+    background_samples: int = 24
+    seed_links: tuple[str, ...] = ("link7",)
+
+
+@dataclass
+class ExoFrame:
+    """The rendered exoskeleton of one frame: silhouette, handle pixels, depth (m, 0 = none)."""
+
+    mask: np.ndarray  # (H, W) bool
+    seed_mask: np.ndarray  # (H, W) bool: pixels of the seed (handle) links
+    depth_m: np.ndarray  # (H, W) float32
+
+
+@dataclass
+class RobotFrame:
+    """The rendered robot of one frame: shaded colour and depth (m, 0 = none)."""
+
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth_m: np.ndarray  # (H, W) float32
+
+
+class RenderSource(Protocol):
+    """Per-frame renders the chain consumes (frame index in the episode's order)."""
+
+    def exo(self, i: int) -> ExoFrame: ...
+
+    def robot(self, i: int) -> RobotFrame: ...
+
+
+class Profile:
+    """Wall-clock seconds per named stage, summed over frames (for the per-stage breakdown)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self.frames = 0
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+
+    def ms_per_frame(self) -> dict[str, float]:
+        """Stage -> milliseconds per frame (total included)."""
+        n = max(self.frames, 1)
+        out = {k: 1000.0 * v / n for k, v in self.seconds.items()}
+        out["total"] = sum(out.values())
+        return out
+
+
+@dataclass
+class AdaptedFrame:
+    """One output frame of :func:`iter_adapted` (also what the QA video shows)."""
+
+    index: int
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth_mm: np.ndarray  # (H, W) uint16
+    human_mask: np.ndarray  # (H, W) bool
+    robot_mask: np.ndarray  # (H, W) bool
+    inpainted_rgb: np.ndarray  # (H, W, 3) uint8 before the robot overlay
+
+
+def compute_masks(
+    rgb: np.ndarray,
+    depth_mm: np.ndarray,
+    renders: RenderSource,
+    fx: float,
+    reference: ReferenceScene | None,
+    config: VisualConfig,
+    human_mask_out: np.ndarray,
+    segmenter: PersonSegmenter | None = None,
+    profile: Profile | None = None,
+) -> FirstSeen:
+    """Pre-pass and pass A: fill ``human_mask_out`` (N, H, W) bool; return the first-seen background."""
+    prof = profile or Profile()
+    n, h, w = depth_mm.shape
+    picks = np.unique(np.linspace(0, n - 1, min(config.background_samples, n)).round().astype(int))
+    cache: dict[int, ExoFrame] = {}
+    with prof.stage("render_exo"):
+        for i in picks:
+            cache[int(i)] = renders.exo(int(i))
+    with prof.stage("masks"):
+        bg = static_background_depth(
+            (depth_mm[i] for i in picks),
+            (dilate(cache[int(i)].mask, config.masks.exo_dilate_px) for i in picks),
+            reference.depth_mm if reference is not None else None,
+        )
+    masker = HumanMasker(bg, fx, config.masks, segmenter)
+    first = FirstSeen(h, w)
+    for i in range(n):
+        with prof.stage("render_exo"):
+            exo = cache.pop(i) if i in cache else renders.exo(i)
+        with prof.stage("masks"):
+            m = masker(rgb[i], depth_mm[i], exo.mask, exo.seed_mask, exo.depth_m)
+            human_mask_out[i] = m.human
+        with prof.stage("inpaint"):
+            first.observe(rgb[i], depth_mm[i], visible_for_learning(m.human, config.inpaint.observe_margin_px))
+    return first
+
+
+def iter_adapted(
+    rgb: np.ndarray,
+    depth_mm: np.ndarray,
+    human_mask: np.ndarray,
+    first_seen: FirstSeen | None,
+    renders: RenderSource,
+    reference: ReferenceScene | None,
+    config: VisualConfig,
+    profile: Profile | None = None,
+) -> Iterator[AdaptedFrame]:
+    """Pass B, frame by frame: inpaint, refine, z-test composite, adapt depth."""
+    prof = profile or Profile()
+    n, h, w = depth_mm.shape
+    inpainter = TemporalInpainter(
+        h, w, config.inpaint, first_seen,
+        reference.rgb if reference is not None else None,
+        reference.depth_mm if reference is not None else None,
+    )
+    refiner = make_refiner(config.refine)
+    ep_ref = None
+    if config.depth_fill == "reference":
+        ep_ref = episode_reference_depth(depth_mm[0], human_mask[0], reference.depth_mm if reference else None)
+    for i in range(n):
+        mask = np.asarray(human_mask[i], dtype=bool)
+        with prof.stage("inpaint"):
+            inp = inpainter(rgb[i], depth_mm[i], mask)
+        with prof.stage("render_robot"):
+            robot = renders.robot(i)
+        with prof.stage("depth"):
+            background = inp.depth_mm if ep_ref is None else ep_ref
+            out_depth, visible = adapt_depth(depth_mm[i], mask, background, robot.depth_m, config.depth)
+        with prof.stage("refine"):
+            robot_rgb = refiner(robot.rgb, robot.depth_m > 0, inp.rgb)
+        with prof.stage("overlay"):
+            out_rgb = composite_visible(inp.rgb, robot_rgb, visible, config.overlay.feather_px)
+        prof.frames += 1
+        yield AdaptedFrame(i, out_rgb, out_depth, mask, visible, inp.rgb)
+
+
+def adapt_visual(
+    rgb: np.ndarray,
+    depth_mm: np.ndarray,
+    renders: RenderSource,
+    fx: float,
+    reference: ReferenceScene | None = None,
+    config: VisualConfig | None = None,
+    out: VisualEpisode | None = None,
+    profile: Profile | None = None,
+    on_frame: Callable[[AdaptedFrame], None] | None = None,
+) -> VisualEpisode:
+    """Run the whole chain on one episode's frames and return the :class:`VisualEpisode`.
+
+    rgb (N, H, W, 3) uint8 and depth_mm (N, H, W) uint16 are read-only inputs (may be memmaps);
+    ``out`` may carry preallocated output arrays (memmaps) for rgb, depth_mm, human_mask and
+    robot_mask; ``on_frame`` sees every adapted frame (QA video, streaming writer).
+    """
+    cfg = config or VisualConfig()
+    n, h, w = depth_mm.shape
+    if out is None:
+        out = VisualEpisode(
+            rgb=np.zeros((n, h, w, 3), np.uint8), depth_mm=np.zeros((n, h, w), np.uint16),
+            human_mask=np.zeros((n, h, w), bool), robot_mask=np.zeros((n, h, w), bool),
+        )
+    if out.human_mask is None or out.robot_mask is None:
+        raise ValueError("out must provide human_mask and robot_mask arrays")
+    segmenter = make_segmenter(cfg.segmenter)
+    try:
+        first = compute_masks(rgb, depth_mm, renders, fx, reference, cfg, out.human_mask, segmenter, profile)
+    finally:
+        close = getattr(segmenter, "close", None)
+        if close is not None:
+            close()
+    for fr in iter_adapted(rgb, depth_mm, out.human_mask, first, renders, reference, cfg, profile):
+        out.rgb[fr.index] = fr.rgb
+        out.depth_mm[fr.index] = fr.depth_mm
+        out.robot_mask[fr.index] = fr.robot_mask
+        if on_frame is not None:
+            on_frame(fr)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Renders from the episode's joints (render/ + kinematics/)
+
+
+class EpisodeRenders:
+    """:class:`RenderSource` for an episode: robot and exoskeleton URDFs posed by the recorded joints.
+
+    One renderer per model for the whole episode (geometry built once, parts moved per frame); link
+    poses come from FK for all frames at once. Both models are posed by the same robot joint angles
+    (the exoskeleton is kinematically isomorphic to the robot, which is the point of its design).
+    """
+
+    def __init__(
+        self,
+        joints_rad: Mapping[str, np.ndarray],
+        gripper_width_m: Mapping[str, np.ndarray],
+        intrinsics: Any,
+        T_camera_base: Mapping[str, np.ndarray],
+        robot_urdf: str,
+        exo_urdf: str,
+        joint_names: Mapping[str, Sequence[str]],
+        seed_links: Sequence[str] = ("link7",),
+        n_threads: int = 0,
+    ) -> None:
+        from kinematics.chain import ArmKinematics
+        from kinematics.descriptions import resolve_urdf
+        from render.renderer import Renderer
+
+        robot_path, exo_path = resolve_urdf(robot_urdf), resolve_urdf(exo_urdf)
+        self._robot = Renderer(intrinsics, n_threads=n_threads)
+        self._exo = Renderer(intrinsics, n_threads=n_threads)
+        self._arms = list(joints_rad)
+        self._T = {a: np.asarray(T_camera_base[a], dtype=np.float64) for a in self._arms}
+        self._robot_parts: dict[str, dict[str, list[int]]] = {}
+        self._exo_parts: dict[str, dict[str, list[int]]] = {}
+        self._robot_poses: dict[str, dict[str, np.ndarray]] = {}
+        self._exo_poses: dict[str, dict[str, np.ndarray]] = {}
+        seed_ids: list[int] = []
+        for arm in self._arms:
+            self._robot_parts[arm] = self._robot.add_urdf(robot_path)
+            self._exo_parts[arm] = self._exo.add_urdf(exo_path)
+            q = np.asarray(joints_rad[arm], dtype=np.float64)
+            g = np.asarray(gripper_width_m[arm], dtype=np.float64)
+            robot_kin = ArmKinematics(robot_path, list(joint_names[arm]))
+            self._robot_poses[arm] = robot_kin.link_poses(q, g)
+            exo_kin = robot_kin if exo_path == robot_path else ArmKinematics(exo_path, list(joint_names[arm]))
+            self._exo_poses[arm] = exo_kin.link_poses(q, g)
+            parts = self._exo_parts[arm]
+            links = [ln for ln in seed_links if ln in parts] or [
+                ln for ln in parts if not any(k in ln for k in ("finger", "gripper"))
+            ]
+            for ln in links:
+                seed_ids.extend(parts[ln])
+        self._seed_ids = np.array(sorted(set(seed_ids)), dtype=np.int32)
+
+    def _poses(self, parts: dict[str, dict[str, list[int]]], poses: dict[str, dict[str, np.ndarray]], i: int
+               ) -> dict[int, np.ndarray]:
+        from render.renderer import part_poses_from_links
+
+        out: dict[int, np.ndarray] = {}
+        for arm in self._arms:
+            out.update(part_poses_from_links(parts[arm], self._T[arm], poses[arm], frame=i, strict=False))
+        return out
+
+    def exo(self, i: int) -> ExoFrame:
+        r = self._exo.render(self._poses(self._exo_parts, self._exo_poses, i), shade=False)
+        seed = np.isin(r.part_id, self._seed_ids) if self._seed_ids.size else r.mask
+        return ExoFrame(mask=r.mask, seed_mask=seed, depth_m=r.depth_m)
+
+    def robot(self, i: int) -> RobotFrame:
+        r = self._robot.render(self._poses(self._robot_parts, self._robot_poses, i), shade=True)
+        return RobotFrame(rgb=r.rgb, depth_m=r.depth_m)
+
+
+def visual_episode(
+    ep: IngestedEpisode,
+    config: DatasetConfig,
+    calibration: Calibration,
+    reference: ReferenceScene | None = None,
+    visual: VisualConfig | None = None,
+    out: VisualEpisode | None = None,
+    profile: Profile | None = None,
+    on_frame: Callable[[AdaptedFrame], None] | None = None,
+) -> VisualEpisode:
+    """The pipeline's entry point: adapt one ingested episode (image + depth adaptors).
+
+    Needs the episode's frames and joints, the dataset config (URDFs, arm joint names), the
+    calibration (``T_camera_base`` per arm) and optionally the empty-workspace reference
+    (:func:`stages.depth_adapt.reference_scene` of ``reference.mcap``'s frames).
+    """
+    vcfg = visual or VisualConfig()
+    renders = EpisodeRenders(
+        joints_rad=ep.joints_rad,
+        gripper_width_m=ep.gripper_width_m,
+        intrinsics=ep.intrinsics,
+        T_camera_base={a: calibration.arms[a].T_camera_base for a in ep.joints_rad},
+        robot_urdf=config.robot_urdf,
+        exo_urdf=config.exoskeleton_urdf,
+        joint_names={a: config.arms[a].joints for a in ep.joints_rad},
+        seed_links=vcfg.seed_links,
+    )
+    return adapt_visual(ep.rgb, ep.depth_mm, renders, ep.intrinsics.fx, reference, vcfg, out, profile, on_frame)

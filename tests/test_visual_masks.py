@@ -1,0 +1,130 @@
+"""Mask logic on synthetic frames with known answers (stages.masks)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stages.masks import (
+    HumanMasker,
+    MaskConfig,
+    components_touching,
+    dilate,
+    foreground_mask,
+    static_background_depth,
+)
+
+H, W = 60, 80
+FX = 100.0
+
+
+def test_foreground_mask_tolerance_and_invalid() -> None:
+    bg = np.full((2, 3), 1000, np.uint16)
+    depth = np.array([[1000, 990, 900], [0, 800, 1200]], np.uint16)
+    bg[1, 1] = 0  # unknown background: never foreground
+    fg = foreground_mask(depth, bg, tol_mm=15, tol_frac=0.0)
+    assert fg.tolist() == [[False, False, True], [False, False, False]]
+
+
+def test_components_touching_keeps_only_seeded_blobs() -> None:
+    cand = np.zeros((10, 10), bool)
+    cand[1:3, 1:3] = True  # seeded
+    cand[6:9, 6:9] = True  # not seeded
+    seeds = np.zeros_like(cand)
+    seeds[2, 2] = True
+    out = components_touching(cand, seeds)
+    assert out[1:3, 1:3].all() and not out[6:9, 6:9].any()
+    assert out.sum() == 4
+    # size filter drops even a seeded blob
+    assert not components_touching(cand, seeds, min_px=5).any()
+
+
+def test_dilate_grows_by_radius() -> None:
+    m = np.zeros((11, 11), bool)
+    m[5, 5] = True
+    d = dilate(m, 2)
+    assert d[5, 3] and d[5, 7] and d[3, 5] and not d[5, 2]
+
+
+def _scene() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Table at 1 m; exoskeleton bar with a handle; a hand+arm at the handle; a cup in the gripper; a stray box."""
+    depth = np.full((H, W), 1000, np.uint16)
+    exo = np.zeros((H, W), bool)
+    exo[10:14, 10:60] = True  # arm links
+    handle = np.zeros((H, W), bool)
+    handle[14:18, 20:24] = True  # handle below the link
+    exo |= handle
+    exo[14:20, 55:58] = True  # gripper finger
+    exo_depth = np.where(exo, 0.6, 0.0).astype(np.float32)
+    depth[exo] = 600
+    hand = np.zeros((H, W), bool)
+    hand[18:24, 18:26] = True  # hand just below the handle
+    hand[24:H, 20:24] = True  # forearm to the image border
+    depth[hand] = 620
+    cup = np.zeros((H, W), bool)
+    cup[20:26, 52:60] = True  # held between the fingers, touching the gripper only
+    depth[cup] = 640
+    stray = np.zeros((H, W), bool)
+    stray[40:48, 60:70] = True  # a static-looking object far from the exoskeleton
+    depth[stray] = 900
+    return depth, exo, handle, exo_depth, hand, cup | stray
+
+
+def test_masker_finds_hand_not_held_object_or_stray_object() -> None:
+    depth, exo, handle, exo_depth, hand, not_human = _scene()
+    bg = np.full((H, W), 1000, np.uint16)
+    cfg = MaskConfig(exo_dilate_px=1, seed_radius_m=0.02, human_dilate_px=0)
+    m = HumanMasker(bg, FX, cfg)(np.zeros((H, W, 3), np.uint8), depth, exo, handle, exo_depth)
+    assert m.human[exo].all()
+    assert m.human[hand].all()
+    # the cup touches only the (dilated) gripper: a 1-px band next to the finger may be masked, the rest not
+    assert not (m.human & not_human & ~dilate(exo, 1)).any()
+    assert not m.hands[exo].any()
+
+
+def test_masker_temporal_persistence_is_bounded() -> None:
+    depth, exo, handle, exo_depth, hand, _ = _scene()
+    bg = np.full((H, W), 1000, np.uint16)
+    cfg = MaskConfig(exo_dilate_px=0, seed_radius_m=0.02, human_dilate_px=0, persist_frames=2)
+    masker = HumanMasker(bg, FX, cfg)
+    rgb = np.zeros((H, W, 3), np.uint8)
+    assert masker(rgb, depth, exo, handle, exo_depth).human[hand].all()
+    # the handle link disappears (e.g. encoder dropout): the arm stays masked for 2 frames, then not
+    no_seed = np.zeros_like(handle)
+    assert masker(rgb, depth, exo, no_seed, exo_depth).human[hand].all()
+    assert masker(rgb, depth, exo, no_seed, exo_depth).human[hand].all()
+    assert not masker(rgb, depth, exo, no_seed, exo_depth).human[hand].any()
+
+
+def test_masker_segmenter_blob_is_gated_by_connectivity() -> None:
+    depth, exo, handle, exo_depth, hand, _ = _scene()
+    bg = np.full((H, W), 1000, np.uint16)
+    sleeve = np.zeros((H, W), bool)
+    sleeve[30:H, 24:28] = True  # beside the forearm, same depth as the table (depth cue misses it)
+    poster = np.zeros((H, W), bool)
+    poster[2:8, 2:8] = True  # a false positive far away
+
+    def segmenter(rgb: np.ndarray, hint: np.ndarray) -> np.ndarray:
+        return (sleeve | poster).astype(np.float32)
+
+    cfg = MaskConfig(exo_dilate_px=0, seed_radius_m=0.02, human_dilate_px=0)
+    m = HumanMasker(bg, FX, cfg, segmenter=segmenter)(np.zeros((H, W, 3), np.uint8), depth, exo, handle, exo_depth)
+    assert m.human[sleeve].all()
+    assert not m.human[poster].any()
+
+
+def test_static_background_depth_median_excludes_exo_and_invalid() -> None:
+    a = np.full((2, 2), 1000, np.uint16)
+    b = a.copy()
+    b[0, 0] = 500  # a passing hand in one sample out of three
+    c = a.copy()
+    c[0, 1] = 0  # invalid reading
+    ex = np.zeros((2, 2), bool)
+    ex[1, 1] = True
+    ref = np.full((2, 2), 1234, np.uint16)
+    d = np.array([[0, 0], [0, 0]], np.uint16)
+    out = static_background_depth([a, b, c, d], [None, None, None, ex], reference_mm=ref)
+    assert out[0, 0] == 1000 and out[0, 1] == 1000 and out[1, 0] == 1000
+    # pixel excluded / invalid everywhere -> reference
+    out2 = static_background_depth([d, d], None, reference_mm=ref)
+    assert (out2 == 1234).all()
+    assert (static_background_depth([d]) == 0).all()
