@@ -234,13 +234,14 @@ def run_stage(
 def build_scan_graph(
     scan: ScanSpec, ctx: RunContext, cache: StageCache, files: Sequence[Path], file_hashes: dict[Path, str],
     force: bool,
-) -> list[Delayed]:
-    """One task per recording."""
-    return [
-        dask.delayed(run_scan, pure=False)(scan.fn, cache, ctx, path, scan_key(scan, ctx, path, file_hashes[path]),
-                                           force, dask_key_name=f"{SCAN}#{k:04d}")
-        for k, path in enumerate(files)
-    ]
+) -> list[tuple[str, Delayed]]:
+    """One task per recording, with its cache key (results are matched to files by key)."""
+    out = []
+    for k, path in enumerate(files):
+        key = scan_key(scan, ctx, path, file_hashes[path])
+        out.append((key, dask.delayed(run_scan, pure=False)(scan.fn, cache, ctx, path, key, force,
+                                                           dask_key_name=f"{SCAN}#{k:04d}")))
+    return out
 
 
 def episode_sources(scan: ScanSpec, cache: StageCache, results: Sequence[StageResult], files: Sequence[Path]

@@ -120,3 +120,86 @@ def fake_spans(path: Path, per_file: int = 1) -> list[EpisodeSpan]:
     """``per_file`` start..stop spans in one file."""
     return [EpisodeSpan(file=Path(path), index_in_file=k, start_ns=k * 10**9, stop_ns=(k + 1) * 10**9)
             for k in range(per_file)]
+
+
+# ── a fake dataset folder and a fake DAG (same stage names as the real one) ──
+
+def write_fake_dataset(root: Path, episodes_per_file: list[list[int | str]], *, arms: tuple[str, ...] = ("left",),
+                       task: str = "stack the cups", min_episode_s: float = 0.5) -> Path:
+    """A dataset folder whose "recordings" are JSON lists of episode lengths (``"boom"``/``"bad"`` fail).
+
+    Only the fake scan/ingest stages can read these files; the YAML files are real.
+    """
+    import json
+
+    import yaml
+
+    from schemas.calibration import save_calibration
+
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "dataset.yaml").write_text(yaml.safe_dump({
+        "task": task, "robot": {"urdf": "builtin:rizon4", "arms": {a: {"joints": [f"joint{i}" for i in range(1, 8)]}
+                                                                 for a in arms}},
+        "exoskeleton": {"urdf": "builtin:airexo2"}, "min_episode_s": min_episode_s,
+    }))
+    save_calibration(fake_calibration(arms), root / "calibration.yaml")
+    (root / "recordings").mkdir(exist_ok=True)
+    for k, lengths in enumerate(episodes_per_file):
+        (root / "recordings" / f"rec_{k:03d}.mcap").write_text(json.dumps(lengths))
+    return root
+
+
+def _fake_lengths(path: Path) -> list[int | str]:
+    import json
+
+    return json.loads(Path(path).read_text())
+
+
+def fake_scan_stage(ctx: object, path: Path) -> list[EpisodeSpan]:
+    return fake_spans(path, len(_fake_lengths(path)))
+
+
+def fake_ingest_stage(ctx: object, source: object) -> IngestedEpisode:
+    from schemas.errors import InputError
+
+    span = source.span  # type: ignore[attr-defined]
+    n = _fake_lengths(span.file)[span.index_in_file]
+    if n == "boom":
+        raise RuntimeError(f"stage failure in {source.label}")  # type: ignore[attr-defined]
+    if n == "bad":
+        raise InputError("unreadable message", file=span.file, topic="/camera/color/image_raw", frame=3)
+    config = ctx.config  # type: ignore[attr-defined]
+    return fake_ingested(int(n), arms=tuple(config.arm_names), label=source.label,  # type: ignore[attr-defined]
+                         task=span.task or config.task, offset=50 * source.index)  # type: ignore[attr-defined]
+
+
+def fake_pose_stage(ctx: object, source: object, ingested: IngestedEpisode) -> PoseEpisode:
+    return fake_pose(ingested)
+
+
+def fake_filter_stage(ctx: object, source: object, ingested: IngestedEpisode, pose: PoseEpisode) -> FilterVerdict:
+    """Reject episodes shorter than ``min_episode_s`` at 10 fps (the fakes' rate)."""
+    min_s = ctx.config.min_episode_s  # type: ignore[attr-defined]
+    duration = ingested.n_frames / 10.0
+    keep = duration >= min_s
+    return FilterVerdict(keep=keep, reasons=[] if keep else [f"too short: {duration:.1f} s < {min_s:g} s"],
+                         frame_keep=np.ones(ingested.n_frames, dtype=bool))
+
+
+def fake_pipeline() -> object:
+    """The real DAG's shape (scan -> ingest -> encoder_to_pose -> visual -> filter) over the fakes."""
+    from pipeline.dag import PipelineSpec, ScanSpec, StageSpec
+    from pipeline.registry import filter_fingerprint, passthrough_stage, summarize_filter, summarize_ingest
+
+    return PipelineSpec(
+        scan=ScanSpec(fake_scan_stage),
+        stages=(
+            StageSpec("ingest", (), fake_ingest_stage, lambda ctx: {"task": ctx.config.task},
+                      summarize=summarize_ingest),
+            StageSpec("encoder_to_pose", ("ingest",), fake_pose_stage),
+            StageSpec("visual", ("ingest",), passthrough_stage),
+            StageSpec("filter", ("ingest", "encoder_to_pose"), fake_filter_stage, filter_fingerprint,
+                      summarize=summarize_filter),
+        ),
+        write_inputs={"ingested": "ingest", "pose": "encoder_to_pose", "visual": "visual", "verdict": "filter"},
+    )

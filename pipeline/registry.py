@@ -174,7 +174,7 @@ def default_pipeline(visual: str = "passthrough") -> PipelineSpec:
         visual_stage = StageSpec("visual", ("ingest",), adapt_visual_stage, visual_fingerprint,
                                  code_modules=_VISUAL_CODE)
     return PipelineSpec(
-        scan=ScanSpec(scan_file, scan_fingerprint, code_modules=("stages.ingest", "stages._mcap_source", "stages._mcap_decode")),
+        scan=ScanSpec(scan_file, scan_fingerprint, code_modules=_INGEST_CODE[:3]),
         stages=(
             StageSpec("ingest", (), ingest_stage, ingest_fingerprint, code_modules=_INGEST_CODE,
                       summarize=summarize_ingest),

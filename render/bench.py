@@ -11,6 +11,7 @@ import argparse
 import time
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,12 @@ RIZON4_URDF = Path(__file__).resolve().parents[2] / "shared" / "robots" / "rizon
 BENCH_Q_RAD = {"joint1": 0.3, "joint2": -0.6, "joint3": 0.0, "joint4": 1.6, "joint5": 0.0, "joint6": 0.8,
                "joint7": 0.0}
 """A typical table-top working pose (elbow up, flange pointing down and forward)."""
+
+
+def _bench_camera() -> np.ndarray:
+    # About 1 m from the base, above and in front: the whole arm fills ~23% of the image, a close
+    # (so rather expensive) version of the paper's global-camera view.
+    return look_at(np.array([0.95, -0.3, 0.8]), np.array([0.3, 0.0, 0.45]))
 
 
 def axis_angle_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -65,9 +72,9 @@ def urdf_link_poses(urdf_path: str | Path, q: Mapping[str, float] | None = None)
     return poses
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+def look_at(eye: np.ndarray, target: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
     """T_camera_world for an OpenCV camera at ``eye`` looking at ``target`` (z forward, y down)."""
-    z = target - eye
+    z = np.asarray(target, dtype=np.float64) - eye
     z = z / np.linalg.norm(z)
     x = np.cross(z, up)
     x = x / np.linalg.norm(x)
@@ -86,39 +93,58 @@ def bench_intrinsics(width: int = 640, height: int = 360) -> CameraIntrinsics:
     return CameraIntrinsics(width=width, height=height, K=K)
 
 
-def bench_render(urdf_path: str | Path = RIZON4_URDF, n_frames: int = 30, width: int = 640, height: int = 360,
-                 shade: bool = True, n_threads: int = 0) -> float:
-    """Median milliseconds per :meth:`Renderer.render` of one Rizon 4 arm seen from a table-top camera.
+BENCH_T_CAMERA_BASE = _bench_camera()
+"""T_camera_base of the benchmark view."""
 
-    The pose changes every frame (joint 1 sweeps) so nothing is accidentally cached between frames.
-    """
+
+@dataclass(frozen=True)
+class BenchResult:
+    """Per-frame medians: wall-clock and CPU time (all threads) of one :meth:`Renderer.render`."""
+
+    wall_ms: float
+    cpu_ms: float
+    mask_fraction: float  # share of the image covered by the robot (how much work a frame was)
+
+
+def bench_render_stats(urdf_path: str | Path = RIZON4_URDF, n_frames: int = 30, width: int = 640,
+                       height: int = 360, shade: bool = True, n_threads: int = 0) -> BenchResult:
+    """Time one Rizon 4 arm seen from a table-top camera, the pose changing every frame (joint 1 sweeps)."""
     renderer = Renderer(bench_intrinsics(width, height), n_threads=n_threads)
     link_parts = renderer.add_urdf(urdf_path)
-    # Camera 1 m in front of and above the base, looking at the workspace, like the paper's global camera.
-    T_camera_base = look_at(np.array([1.1, -0.35, 0.75]), np.array([0.35, 0.0, 0.3]))
+    T_camera_base = BENCH_T_CAMERA_BASE
     frames = []
     for i in range(n_frames):
         q = dict(BENCH_Q_RAD, joint1=BENCH_Q_RAD["joint1"] + 0.4 * np.sin(i / max(n_frames, 1) * 2 * np.pi))
         frames.append(part_poses_from_links(link_parts, T_camera_base, urdf_link_poses(urdf_path, q), strict=False))
-    renderer.render(frames[0], shade=shade)  # warm-up (first Embree commit happens lazily)
-    times = []
+    renderer.render(frames[0], shade=shade)  # warm-up (Embree builds its BVH lazily, on the first cast)
+    wall, cpu, cover = [], [], []
     for poses in frames:
-        start = time.perf_counter()
-        renderer.render(poses, shade=shade)
-        times.append(time.perf_counter() - start)
-    # Median, not mean: the machine is shared and other jobs' bursts should not count as ours.
-    return float(np.median(times)) * 1e3
+        start, start_cpu = time.perf_counter(), time.process_time()
+        res = renderer.render(poses, shade=shade)
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
+        cover.append(res.mask.mean())
+    # Medians, not means: the machine is shared and other jobs' bursts should not count as ours.
+    return BenchResult(wall_ms=float(np.median(wall)) * 1e3, cpu_ms=float(np.median(cpu)) * 1e3,
+                       mask_fraction=float(np.mean(cover)))
+
+
+def bench_render(urdf_path: str | Path = RIZON4_URDF, n_frames: int = 30, width: int = 640, height: int = 360,
+                 shade: bool = True, n_threads: int = 0) -> float:
+    """Median wall-clock milliseconds per :meth:`Renderer.render` (see :func:`bench_render_stats`)."""
+    return bench_render_stats(urdf_path, n_frames, width, height, shade, n_threads).wall_ms
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--urdf", default=str(RIZON4_URDF))
     parser.add_argument("--frames", type=int, default=30)
-    parser.add_argument("--threads", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=0, help="Open3D threads per cast (0: all cores)")
     args = parser.parse_args()
     for shade in (True, False):
-        ms = bench_render(args.urdf, args.frames, shade=shade, n_threads=args.threads)
-        print(f"render 640x360 {'shaded' if shade else 'depth+ids'}: {ms:.2f} ms/frame")
+        r = bench_render_stats(args.urdf, args.frames, shade=shade, n_threads=args.threads)
+        print(f"render 640x360 {'shaded' if shade else 'depth+ids'}: {r.wall_ms:.2f} ms/frame wall, "
+              f"{r.cpu_ms:.2f} ms CPU (threads={args.threads}, robot covers {100 * r.mask_fraction:.0f}% of the image)")
 
 
 if __name__ == "__main__":

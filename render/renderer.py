@@ -6,7 +6,7 @@ Design (why it is fast enough for two model renders per frame at 640x360 on 2 co
   frame. A frame never rebuilds geometry: the camera rays are moved into the part's frame instead
   (``o_part = R^T (0 - t)``, ``d_part = R^T d_camera`` for ``T_camera_part = [R | t]``).
 * Rays are cast only where the part can be: the part's 3-D convex hull is projected each frame and
-  filled as a polygon (dilated by a pixel so the test is conservative); pixels already covered by a
+  filled as a polygon (grown by a pixel so the test is conservative); pixels already covered by a
   nearer surface than the part's nearest point are skipped, and parts are visited near to far.
 * Camera ray directions are stored with unit z (``K^-1 [u, v, 1]``, lens distortion undone once at
   construction), so Embree's parametric hit distance *is* the z-depth, in every part's frame alike.
@@ -52,6 +52,8 @@ class RenderResult:
 @dataclass
 class _Part:
     name: str
+    vertices: np.ndarray  # (V, 3) float32, part frame (kept to rebuild the scene after unpickling)
+    triangles: np.ndarray  # (T, 3) uint32
     scene: o3d.t.geometry.RaycastingScene
     hull_points: np.ndarray  # (P, 3) float64, part frame: convex hull vertices (culling)
     hull_edges: np.ndarray  # (E, 2) int: hull edges (clipping against the near plane)
@@ -114,7 +116,11 @@ def _hull(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     degenerate geometry (qhull rejects coplanar input)."""
     import trimesh
 
+    centred = vertices - vertices.mean(axis=0)
+    thickness = np.linalg.svd(centred, compute_uv=False)[-1] if len(vertices) >= 4 else 0.0
     try:
+        if thickness <= 1e-9 * max(float(np.abs(centred).max()), 1e-12):
+            raise ValueError("flat geometry")
         hull = trimesh.convex.convex_hull(vertices)
         if len(hull.faces) >= 4 and hull.volume > 0:
             pts = np.asarray(hull.vertices, dtype=np.float64)
@@ -132,6 +138,15 @@ def _hull(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     normals = np.asarray(box.face_normals, dtype=np.float64)
     d = -np.einsum("ij,ij->i", normals, pts[box.faces[:, 0]])
     return pts, np.asarray(box.edges_unique, dtype=np.int64), np.column_stack([normals, d])
+
+
+def _build_scene(vertices: np.ndarray, triangles: np.ndarray, n_threads: int) -> o3d.t.geometry.RaycastingScene:
+    """An Embree scene of one part, its BVH built now (Open3D builds lazily on the first cast, which
+    would make the first frame slow and concurrent first renders race)."""
+    scene = o3d.t.geometry.RaycastingScene(nthreads=n_threads)
+    scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
+    scene.cast_rays(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)))
+    return scene
 
 
 def _clip_polygon(poly: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -206,6 +221,17 @@ class Renderer:
                           axis=1)
         return np.column_stack([xy, np.ones(len(xy))]).astype(np.float32)
 
+    def __getstate__(self) -> dict:
+        # Open3D scenes do not pickle; ship the triangles and rebuild them (for process pools).
+        state = self.__dict__.copy()
+        state["_parts"] = [{**p.__dict__, "scene": None} for p in self._parts]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        parts = [_Part(**{**p, "scene": _build_scene(p["vertices"], p["triangles"], state["n_threads"])})
+                 for p in state["_parts"]]
+        self.__dict__.update({**state, "_parts": parts})
+
     @property
     def part_names(self) -> dict[int, str]:
         """Part id -> name."""
@@ -225,17 +251,19 @@ class Renderer:
             raise ValueError(f"part {name!r}: triangles must be (T>=1, 3), got {triangles.shape}")
         if triangles.min() < 0 or triangles.max() >= len(vertices):
             raise ValueError(f"part {name!r}: triangle index out of range")
-        scene = o3d.t.geometry.RaycastingScene(nthreads=self.n_threads)
-        scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
-                            o3d.core.Tensor(triangles.astype(np.uint32)))
+        if not np.isfinite(vertices).all():
+            raise ValueError(f"part {name!r}: vertices contain NaN or infinite values")
+        color = _as_color(color_rgb, len(triangles))
+        v32, t32 = vertices.astype(np.float32), triangles.astype(np.uint32)
+        scene = _build_scene(v32, t32, self.n_threads)
         v = vertices[triangles]
         fn = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
         fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)
         corner = _corner_normals(vertices, triangles, self.crease_deg) if self.smooth_normals else None
         pts, edges, planes = _hull(vertices)
-        self._parts.append(_Part(name=name, scene=scene, hull_points=pts, hull_edges=edges, hull_planes=planes,
-                                 face_normals=fn.astype(np.float32), corner_normals=corner,
-                                 color=_as_color(color_rgb, len(triangles))))
+        self._parts.append(_Part(name=name, vertices=v32, triangles=t32, scene=scene, hull_points=pts,
+                                 hull_edges=edges, hull_planes=planes, face_normals=fn.astype(np.float32),
+                                 corner_normals=corner, color=color))
         return self.first_part_id + len(self._parts) - 1
 
     def add_urdf(self, urdf_path: str | Path, max_triangles: int = DEFAULT_MAX_TRIANGLES,
@@ -277,9 +305,12 @@ class Renderer:
         z_near = max(float(P[:, 2].min()), NEAR_M)
         n = (P[:, :2] / P[:, 2:3]).astype(np.float32)
         poly = cv2.convexHull(n).reshape(-1, 2).astype(np.float64)
-        poly = _clip_polygon(poly, self._nbox_lo, self._nbox_hi)
-        if len(poly) < 3:
-            return None
+        # OpenCV clips polygons to the image itself; clip here only where distortion would fold far-out
+        # points back into view, or where near-plane points would overflow fillPoly's fixed point.
+        if self._distorted or np.abs(poly).max() > 1e4:
+            poly = _clip_polygon(poly, self._nbox_lo, self._nbox_hi)
+            if len(poly) < 3:
+                return None
         if self._distorted:
             # Distortion bends straight edges: densify them before mapping to pixels.
             q = np.roll(poly, -1, axis=0)
@@ -296,20 +327,21 @@ class Renderer:
         v1 = min(int(np.ceil(uv[:, 1].max())) + 2, self.height)
         if u0 >= u1 or v0 >= v1:
             return None
-        mask = np.zeros((v1 - v0, u1 - u0), np.uint8)
+        # Full-width rows so that the mask's flat indices are image indices up to a row offset.
+        mask = np.zeros((v1 - v0, self.width), np.uint8)
         shift = 4
-        pts = np.round((uv - [u0, v0]) * (1 << shift)).astype(np.int32)
+        pts = np.round((uv - [0, v0]) * (1 << shift)).astype(np.int32)
         cv2.fillPoly(mask, [pts], 1, lineType=cv2.LINE_8, shift=shift)
-        # Dilate by one pixel: fillPoly tests pixel centres, a ray may still graze the edge pixel.
-        mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
-        ys, xs = np.nonzero(mask)
-        return (ys + v0) * self.width + (xs + u0), z_near
+        # Grow by about a pixel with a thick outline (10x cheaper than cv2.dilate): fillPoly tests
+        # pixel centres, and a ray may still graze the part in an edge pixel.
+        cv2.polylines(mask, [pts], True, 1, thickness=3, lineType=cv2.LINE_8, shift=shift)
+        return np.flatnonzero(mask.view(bool)) + v0 * self.width, z_near  # bool: numpy's fast nonzero path
 
     def render(self, part_poses_camera: Mapping[int, np.ndarray], *, shade: bool = True) -> RenderResult:
         """Render the parts in ``part_poses_camera`` (part id -> T_camera_part 4x4); others are hidden.
 
         ``shade=False`` skips normals and colour (depth, ids and mask only; faster).
-        Not thread-safe: use one Renderer per thread/process.
+        Safe to call from several threads at once (geometry is read-only once added).
         """
         H, W = self.height, self.width
         n_pix = H * W

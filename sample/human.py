@@ -30,12 +30,12 @@ HAND_RADII_M = (0.05, 0.026, 0.046)  # along the hand (fingers), palm thickness,
 FOREARM_LENGTH_M = 0.25
 FOREARM_RADIUS_M = 0.034
 WRIST_OFFSET_M = 0.07  # handle centre -> wrist, along the forearm
-UPPER_ARM_LENGTH_M = 0.45  # long enough to leave the image; the shoulder itself is never seen
+UPPER_ARM_LENGTH_M = 0.3  # long enough to leave the image; the shoulder itself is never seen
 UPPER_ARM_RADIUS_M = 0.048
 FOREARM_TILT = 0.35
 """How much of the shoulder direction's component along the handle axis the forearm keeps (wrist flexion)."""
 
-SHOULDER_WORLD_M = {"left": np.array([-0.28, -0.62, 0.40]), "right": np.array([0.28, -0.62, 0.40])}
+SHOULDER_WORLD_M = {"left": np.array([-0.3, -0.6, 0.25]), "right": np.array([0.3, -0.6, 0.25])}
 """The operator stands at the camera side of the table, shoulders a little below and beside the camera."""
 
 

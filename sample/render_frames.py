@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from render.renderer import Renderer, RenderResult, composite, part_poses_from_links
+from render.renderer import Renderer, RenderResult, part_poses_from_links
+from render.urdf_visuals import load_visuals
 from sample import human
 from sample.scene import Scene
 
@@ -31,6 +32,30 @@ class DomainFrame:
     normal_camera: np.ndarray  # (H, W, 3) float32
     human_mask: np.ndarray  # (H, W) bool: operator + exoskeleton pixels (recorded domain), else all False
     robot_mask: np.ndarray  # (H, W) bool: robot pixels (robot domain), else all False
+
+
+def add_urdf_merged(renderer: Renderer, urdf_path: str, prefix: str) -> dict[str, list[int]]:
+    """Add a URDF with one part per link (its visuals merged, colours per triangle); returns link -> [part id].
+
+    ``Renderer.add_urdf`` makes one part per visual (a link has one per material); every part
+    costs a hull projection and a ray-cast call per frame, so merging halves the per-frame cost.
+    """
+    by_link: dict[str, list] = {}
+    for vis in load_visuals(urdf_path):
+        by_link.setdefault(vis.link, []).append(vis)
+    out: dict[str, list[int]] = {}
+    for link, visuals in by_link.items():
+        verts, tris, colors, base = [], [], [], 0
+        for vis in visuals:
+            verts.append(vis.vertices_link)
+            tris.append(vis.triangles + base)
+            base += len(vis.vertices_link)
+            fc = vis.face_colors_rgb if vis.face_colors_rgb is not None else np.broadcast_to(
+                vis.color_rgb, (len(vis.triangles), 3))
+            colors.append(fc)
+        out[link] = [renderer.add_part(f"{prefix}/{link}", np.concatenate(verts), np.concatenate(tris),
+                                       np.concatenate(colors).astype(np.float64))]
+    return out
 
 
 def _texture(name: str, xyz_world: np.ndarray) -> np.ndarray:
@@ -86,8 +111,8 @@ class SampleRenderer:
         self.robot_links: dict[str, dict[str, list[int]]] = {}
         self.human_ids: dict[str, dict[str, int]] = {}
         for arm in scene.arms:
-            self.exo_links[arm] = dyn.add_urdf(exo_urdf)
-            self.robot_links[arm] = dyn.add_urdf(robot_urdf)
+            self.exo_links[arm] = add_urdf_merged(dyn, exo_urdf, f"{arm}_exo")
+            self.robot_links[arm] = add_urdf_merged(dyn, robot_urdf, f"{arm}_robot")
             self.human_ids[arm] = {p.name: dyn.add_part(p.name, *p.mesh, p.color_rgb)
                                    for p in human.human_arm_parts(arm)}
         self._human_set = np.array(sorted({i for arm in scene.arms for ids in self.exo_links[arm].values()
@@ -100,11 +125,17 @@ class SampleRenderer:
         return {self.object_ids[name]: self.scene.T_camera_world @ T for name, T in T_world_objects.items()}
 
     def _finish(self, poses: dict[int, np.ndarray], human_domain: bool, robot_domain: bool) -> DomainFrame:
-        res = composite([self.background, self.dynamic.render(poses)])
-        human_mask = np.isin(res.part_id, self._human_set) if human_domain else np.zeros(res.part_id.shape, bool)
-        robot_mask = np.isin(res.part_id, self._robot_set) if robot_domain else np.zeros(res.part_id.shape, bool)
-        return DomainFrame(rgb=res.rgb, depth_m=res.depth_m, normal_camera=res.normal_camera,
-                           human_mask=human_mask, robot_mask=robot_mask)
+        bg, dyn = self.background, self.dynamic.render(poses)
+        # Two-layer z-composite by masked assignment (render.composite's general N-way gather is
+        # several times slower, and this runs twice per frame).
+        front = (dyn.depth_m > 0) & ((dyn.depth_m < bg.depth_m) | (bg.depth_m <= 0))
+        rgb, depth, normal, part_id = bg.rgb.copy(), bg.depth_m.copy(), bg.normal_camera.copy(), bg.part_id.copy()
+        rgb[front], depth[front], normal[front], part_id[front] = (dyn.rgb[front], dyn.depth_m[front],
+                                                                   dyn.normal_camera[front], dyn.part_id[front])
+        human_mask = np.isin(part_id, self._human_set) if human_domain else np.zeros(part_id.shape, bool)
+        robot_mask = np.isin(part_id, self._robot_set) if robot_domain else np.zeros(part_id.shape, bool)
+        return DomainFrame(rgb=rgb, depth_m=depth, normal_camera=normal, human_mask=human_mask,
+                           robot_mask=robot_mask)
 
     def render_recorded(self, T_world_objects: dict[str, np.ndarray], link_poses: dict[str, dict[str, np.ndarray]],
                         human_poses_world: dict[str, dict[str, np.ndarray]]) -> DomainFrame:

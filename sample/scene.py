@@ -82,8 +82,8 @@ def _intrinsics(rng: np.random.Generator) -> CameraIntrinsics:
 def build_scene(rng: np.random.Generator) -> Scene:
     """The session's workspace; small random variations in camera pose, intrinsics and object layout."""
     intrinsics = _intrinsics(rng)
-    eye = np.array([0.0, -0.82, 1.02]) + rng.uniform(-0.02, 0.02, size=3)
-    target = np.array([0.0, 0.30, 0.20]) + rng.uniform(-0.02, 0.02, size=3)
+    eye = np.array([0.0, -0.92, 0.95]) + rng.uniform(-0.02, 0.02, size=3)
+    target = np.array([0.0, 0.28, 0.32]) + rng.uniform(-0.02, 0.02, size=3)
     T_world_camera = shapes.look_at(eye, target)
     T_camera_world = shapes.invert(T_world_camera)
 
@@ -115,20 +115,20 @@ def build_scene(rng: np.random.Generator) -> Scene:
 
     # Toys: each side's arm picks from the toys on its side of the table. Distinct colours help masks.
     toy_specs = [
-        ("red_block", "left", shapes.box((0.045, 0.045, 0.045)), (0.85, 0.12, 0.10), 0.045, 0.045,
-         (-0.24, 0.10)),
-        ("blue_can", "left", shapes.cylinder(0.026, 0.085), (0.12, 0.30, 0.82), 0.052, 0.085, (-0.12, 0.02)),
-        ("purple_block", "left", shapes.box((0.05, 0.035, 0.06)), (0.50, 0.20, 0.65), 0.035, 0.06,
-         (-0.30, 0.26)),
-        ("yellow_block", "right", shapes.box((0.06, 0.04, 0.05)), (0.95, 0.80, 0.10), 0.04, 0.05, (0.24, 0.09)),
-        ("green_can", "right", shapes.cylinder(0.03, 0.065), (0.15, 0.62, 0.22), 0.06, 0.065, (0.13, 0.01)),
-        ("orange_cup", "right", shapes.cylinder(0.028, 0.07), (0.95, 0.48, 0.10), 0.056, 0.07, (0.30, 0.25)),
+        ("red_block", "left", shapes.box((0.05, 0.05, 0.05)), (0.85, 0.12, 0.10), (-0.20, 0.12)),
+        ("blue_can", "left", shapes.cylinder(0.028, 0.09), (0.12, 0.30, 0.82), (-0.10, 0.26)),
+        ("purple_block", "left", shapes.box((0.06, 0.04, 0.065)), (0.50, 0.20, 0.65), (-0.26, 0.0)),
+        ("yellow_block", "right", shapes.box((0.065, 0.045, 0.055)), (0.95, 0.80, 0.10), (0.20, 0.12)),
+        ("green_can", "right", shapes.cylinder(0.032, 0.07), (0.15, 0.62, 0.22), (0.10, 0.26)),
+        ("orange_cup", "right", shapes.cylinder(0.03, 0.075), (0.95, 0.48, 0.10), (0.26, 0.0)),
     ]
     objects = []
-    for name, side, mesh, color, width, height, xy in toy_specs:
+    for name, side, mesh, color, xy in toy_specs:
+        extent = np.ptp(mesh[0], axis=0)
         xy_j = np.asarray(xy) + rng.uniform(-0.02, 0.02, size=2)
         objects.append(SceneObject(name, mesh, color, shapes.pose((*xy_j, 0.0), rng.uniform(-0.6, 0.6)),
-                                   side=side, grasp_width_m=width, height_m=height))
+                                   side=side, grasp_width_m=float(min(extent[0], extent[1])),
+                                   height_m=float(extent[2])))
     return Scene(intrinsics=intrinsics, T_camera_world=T_camera_world, T_world_base=T_world_base,
                  static=static, objects=objects, basket=basket, place_xy_world=place_xy,
                  basket_floor_z_m=0.008)

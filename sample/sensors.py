@@ -1,13 +1,15 @@
 """RGB-D sensor effects applied to clean renders: colour noise, JPEG, depth noise that grows with distance, holes.
 
 The model follows what an Intel RealSense D4xx global camera hands a recorder: colour with
-signal-dependent noise (and JPEG artefacts when the rig stores compressed images); depth whose
+signal-dependent noise (JPEG artefacts come from the writer when the rig stores compressed images); depth whose
 error grows with the square of the distance (stereo triangulation), holes along depth
 discontinuities (occlusion shadow to the left of near objects, since depth is computed from
 the left imager) and at grazing angles, a sprinkle of dropouts, and nothing beyond the range.
 """
 
 from __future__ import annotations
+
+import functools
 
 import cv2
 import numpy as np
@@ -28,38 +30,40 @@ DEPTH_SHADOW_PX = 3
 DEPTH_GRAZING_COS = 0.12
 """Surfaces seen more obliquely than this (|cos| between ray and normal) give no reading."""
 DEPTH_DROPOUT_FRAC = 0.003
+_DROPOUT_Z = 2.748
+"""Standard-normal quantile of 1 - DEPTH_DROPOUT_FRAC (scipy.stats.norm.ppf(0.997))."""
 JPEG_QUALITY = 90
+"""Quality of the rig's compressed colour topic (RealSense ROS driver default-ish)."""
 
 
-def add_rgb_noise(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Signal-dependent Gaussian noise and a small per-frame exposure wobble, back to uint8."""
-    img = rgb.astype(np.float32)
+class NoisePool:
+    """A pool of standard-normal samples that frames slice at random offsets.
+
+    Drawing 700k fresh normals per frame costs more than all the rest of the colour model; a
+    slice of a 4M-sample pool at a random offset is free and, to the eye and to any statistic a
+    pipeline computes, just as random (no two frames share an offset in practice).
+    """
+
+    def __init__(self, rng: np.random.Generator, size: int = 1 << 22) -> None:
+        self.samples = rng.standard_normal(size, dtype=np.float32)
+
+    def take(self, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+        """Standard normals of ``shape`` (a read-only view into the pool)."""
+        n = int(np.prod(shape))
+        offset = int(rng.integers(0, self.samples.size - n))
+        return self.samples[offset:offset + n].reshape(shape)
+
+
+_RGB_SIGMA_LUT = np.sqrt(RGB_READ_NOISE**2 + RGB_SHOT_NOISE * np.arange(256, dtype=np.float32)).astype(np.float32)
+
+
+def add_rgb_noise(rgb: np.ndarray, noise: NoisePool, rng: np.random.Generator) -> np.ndarray:
+    """Signal-dependent Gaussian noise (sigma from a per-level table) and a small exposure wobble, back to uint8."""
     gain = np.float32(1.0 + rng.normal(0.0, 0.01))  # auto-exposure never settles exactly
-    sigma = np.sqrt(RGB_READ_NOISE**2 + RGB_SHOT_NOISE * img)
-    noisy = img * gain + sigma * rng.standard_normal(img.shape, dtype=np.float32)
-    return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
-
-
-def encode_jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
-    """JPEG bytes of an RGB image (what a rig's compressed image topic carries)."""
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise RuntimeError("JPEG encoding failed")
-    return buf.tobytes()
-
-
-def encode_png(rgb: np.ndarray) -> bytes:
-    """PNG bytes of an RGB image (lossless alternative on the compressed topic)."""
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return buf.tobytes()
-
-
-def decode_image(data: bytes) -> np.ndarray:
-    """RGB uint8 image from JPEG/PNG bytes (what the pipeline will see)."""
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    noisy = rgb.astype(np.float32) * gain
+    noisy += _RGB_SIGMA_LUT[rgb] * noise.take(rgb.shape, rng)
+    noisy += 0.5
+    return np.clip(noisy, 0, 255).astype(np.uint8)
 
 
 def depth_discontinuity_holes(depth_m: np.ndarray) -> np.ndarray:
@@ -103,7 +107,16 @@ def _behind_neighbour(z: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return z > nearest + np.maximum(0.02, DEPTH_EDGE_REL * nearest)
 
 
-def add_depth_noise(depth_m: np.ndarray, normal_camera: np.ndarray, K: np.ndarray,
+@functools.lru_cache(maxsize=4)
+def _unit_rays(K_flat: tuple[float, ...], h: int, w: int) -> np.ndarray:
+    """(H, W, 3) unit viewing rays ((u - cx) / fx, (v - cy) / fy, 1) / norm of a pinhole camera."""
+    fx, cx, fy, cy = K_flat[0], K_flat[2], K_flat[4], K_flat[5]
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    rays = np.stack([(xs - cx) / fx, (ys - cy) / fy, np.ones_like(xs)], axis=-1)
+    return (rays / np.linalg.norm(rays, axis=-1, keepdims=True)).astype(np.float32)
+
+
+def add_depth_noise(depth_m: np.ndarray, normal_camera: np.ndarray, K: np.ndarray, noise: NoisePool,
                     rng: np.random.Generator) -> np.ndarray:
     """Noisy depth (H, W) float32 metres, 0 = no reading, from a clean render (0 = no hit).
 
@@ -114,19 +127,16 @@ def add_depth_noise(depth_m: np.ndarray, normal_camera: np.ndarray, K: np.ndarra
     z = depth_m.astype(np.float32)
     valid = z > 0
     sigma = DEPTH_NOISE_PER_M2 * z * z
-    white = rng.standard_normal((h, w), dtype=np.float32)
+    white = noise.take((h, w), rng)
     coarse = rng.standard_normal((h // 8 + 1, w // 8 + 1), dtype=np.float32)
     smooth = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
     noisy = z + sigma * (0.7 * white + 0.7 * smooth)
 
     holes = depth_discontinuity_holes(z)
-    # Grazing angle between the pixel's viewing ray ((u - cx) / fx, (v - cy) / fy, 1) and the surface.
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    rays = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)], axis=-1)
-    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
-    cos = np.abs(np.sum(rays * normal_camera.astype(np.float32), axis=-1))
+    rays = _unit_rays(tuple(np.asarray(K, dtype=np.float64).reshape(-1).tolist()), h, w)
+    cos = np.abs(np.einsum("hwc,hwc->hw", rays, normal_camera.astype(np.float32)))
     holes |= valid & (cos < DEPTH_GRAZING_COS)
-    holes |= rng.random((h, w), dtype=np.float32) < DEPTH_DROPOUT_FRAC
+    holes |= noise.take((h, w), rng) > _DROPOUT_Z  # a normal sample beyond this is as rare as a dropout
     holes |= (z < DEPTH_MIN_M) | (z > DEPTH_MAX_M)
     out = np.where(valid & ~holes, noisy, 0.0).astype(np.float32)
     return np.maximum(out, 0.0)

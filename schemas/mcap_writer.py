@@ -208,6 +208,11 @@ class RecordingWriter:
                 self._ros2_schemas[type_name] = schema
             self._ros2.write_message(topic, schema, message, log_time=log_time_ns, publish_time=log_time_ns)
             return
+        data = json.dumps(_jsonable(message), allow_nan=True).encode()
+        self._mcap.add_message(self._json_channel(topic, type_name), log_time=log_time_ns, data=data,
+                               publish_time=log_time_ns)
+
+    def _json_channel(self, topic: str, type_name: str) -> int:
         channel_id = self._json_channels.get(topic)
         if channel_id is None:
             schema_id = self._json_schemas.get(type_name)
@@ -217,8 +222,14 @@ class RecordingWriter:
                 self._json_schemas[type_name] = schema_id
             channel_id = self._mcap.register_channel(topic, "json", schema_id)
             self._json_channels[topic] = channel_id
-        data = json.dumps(_jsonable(message), allow_nan=True).encode()
-        self._mcap.add_message(channel_id, log_time=log_time_ns, data=data, publish_time=log_time_ns)
+        return channel_id
+
+    def write_raw_json(self, topic: str, type_name: str, data: bytes, log_time_ns: int) -> None:
+        """A message whose bytes are written as given (JSON files only): for tests of corrupt messages."""
+        if self.encoding != "json":
+            raise ValueError("write_raw_json needs encoding='json'")
+        self._mcap.add_message(self._json_channel(topic, type_name), log_time=int(log_time_ns), data=bytes(data),
+                               publish_time=int(log_time_ns))
 
     def _header(self, stamp_ns: int) -> dict[str, Any]:
         return {"stamp": stamp_dict(stamp_ns), "frame_id": self.frame_id}

@@ -68,9 +68,12 @@ class JointStateMsg:
     positions: list[float]
 
 
-def normalise_type(name: str) -> str:
-    """``sensor_msgs/Image`` and ``sensor_msgs/msg/Image`` are the same type."""
-    return name.replace("/msg/", "/")
+def type_basename(name: str) -> str:
+    """``Image`` for ``sensor_msgs/msg/Image``, ``sensor_msgs/Image`` or ``sensor_msgs.msg.Image``.
+
+    Compared by base name only: JSON writers name their schemas loosely, and the fields decide anyway.
+    """
+    return name.replace(".", "/").rsplit("/", 1)[-1]
 
 
 def check_topic_type(info: TopicInfo, expected_type: str, file: Path) -> None:
@@ -81,7 +84,7 @@ def check_topic_type(info: TopicInfo, expected_type: str, file: Path) -> None:
     if info.message_encoding == "cdr" and info.schema_encoding != "ros2msg":
         raise InputError(f"CDR messages need a ros2msg schema, found schema encoding {info.schema_encoding!r}",
                          file=file, topic=info.topic)
-    if info.schema_name and normalise_type(info.schema_name) != normalise_type(expected_type):
+    if info.schema_name and type_basename(info.schema_name) != type_basename(expected_type):
         raise InputError(f"expected message type {expected_type}, found {info.schema_name}", file=file,
                          topic=info.topic)
 

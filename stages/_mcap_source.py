@@ -29,6 +29,7 @@ from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, DataEnd, Footer, Message, MessageIndex, Schema
 from mcap.stream_reader import breakup_chunk
+from mcap.summary import Summary
 
 from schemas.errors import InputError
 
@@ -61,8 +62,8 @@ class Damage:
         else:
             last = (f"the last good message is {self.last_good_topic} #{self.last_good_index} at log time "
                     f"{self.last_good_log_time_ns} ns ({self.last_good_log_time_ns / 1e9:.3f} s)")
-        return (f"truncated or corrupt MCAP: readable data ends at byte {self.offset} of {self.file_size} "
-                f"({self.reason}); {last}")
+        return (f"truncated or corrupt MCAP: readable data ends at byte {self.offset} of {self.file_size}: "
+                f"{self.reason}; {last}")
 
     def to_dict(self) -> dict[str, object]:
         """JSON-ready form for ``IngestedEpisode.encoder_stats`` (the run report)."""
@@ -138,7 +139,7 @@ class McapRecording:
 
     # --- opening ------------------------------------------------------------------------------
 
-    def _read_summary(self):  # -> mcap Summary | None
+    def _read_summary(self) -> Summary | None:
         """The summary when the file is finished and chunk-indexed; None means: read sequentially."""
         self._file.seek(-len(MCAP_MAGIC), io.SEEK_END)
         if self.file_size < 2 * len(MCAP_MAGIC) or self._file.read(len(MCAP_MAGIC)) != MCAP_MAGIC:

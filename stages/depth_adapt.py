@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from schemas.errors import InputError
+from stages.masks import median_nonzero
 
 MAX_REFERENCE_FRAMES = 64
 """The median uses at most this many reference frames, evenly spaced (bounded memory, same result
@@ -47,13 +48,7 @@ def median_valid_depth(frames_mm: Iterable[np.ndarray]) -> np.ndarray:
     frames = _evenly(list(frames_mm), MAX_REFERENCE_FRAMES)
     if not frames:
         raise InputError("reference depth needs at least one frame")
-    stack = np.stack(frames).astype(np.float32)
-    valid = stack > 0
-    stack[~valid] = np.nan
-    any_valid = valid.any(axis=0)
-    stack[:, ~any_valid] = 0.0  # no all-NaN slices: nanmedian would warn
-    med = np.nanmedian(stack, axis=0)
-    return np.where(any_valid, np.round(med), 0).astype(np.uint16)
+    return median_nonzero(np.stack([np.asarray(f, dtype=np.uint16) for f in frames]))
 
 
 def reference_scene(

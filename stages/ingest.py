@@ -90,8 +90,9 @@ LOG_WINDOW_MARGIN_NS = 3_000_000_000
 between stamp and log time is far below this on real rigs."""
 
 MAX_WINDOW_LAG_NS = 1_000_000_000
-"""If any message fetched shows ``|log time - stamp|`` above this, the window might have missed
-messages stamped inside the episode, so the episode is read again without a window."""
+"""If any message fetched shows ``|log time - stamp|`` above this (or the window holds no colour
+frame of the span), the window might have missed messages stamped inside the episode, so the
+episode is read again without a window."""
 
 def _with_recording[T](path: Path, salvage: bool, fn: Callable[[McapRecording], T]) -> T:
     """Run ``fn`` on the opened recording; if the index turns out to lie (corrupt chunk behind an
@@ -160,7 +161,8 @@ class _ImageReader:
         self.rec, self.decoder = rec, decoder
         self.size: dict[str, tuple[int, int]] = {}  # topic -> (height, width)
 
-    def stamp(self, raw: RawMessage) -> tuple[Any, int, Where]:
+    def decode(self, raw: RawMessage) -> tuple[Any, int, Where]:
+        """The decoded message, its time (contract rule) and where it is, for errors."""
         where = Where(self.rec.path, raw.topic, raw.index)
         msg = self.decoder.fields(raw)
         return msg, stamp_ns(msg, raw.log_time_ns, where), where
@@ -211,12 +213,59 @@ def _pair_by_stamp(color_ns: np.ndarray, depth_ns: np.ndarray, tol_ns: int = PAI
     return match
 
 
-def _release_into(frames: list[np.ndarray | None], keep: np.ndarray, out: np.ndarray) -> None:
-    """Copy ``frames[keep[i]]`` to ``out[i]`` and free every frame once used (no second full copy)."""
-    for i, k in enumerate(keep.tolist()):
-        out[i] = frames[k]
-        frames[k] = None
-    frames.clear()
+class _FrameStore:
+    """Append-only frame storage in large preallocated blocks, drained into one output array.
+
+    Why blocks: a list of per-frame arrays followed by one big output array needs twice the
+    episode's memory, because freed small arrays stay in the allocator's heap. Blocks of at least
+    ``BLOCK_BYTES`` are separate mappings that go back to the OS as soon as they are drained, so the
+    peak is the output plus about one block.
+    """
+
+    BLOCK_BYTES = 40 * 2**20  # above glibc's largest mmap threshold (32 MiB): freed blocks leave the heap
+    MAX_BLOCK_FRAMES = 1024
+
+    def __init__(self, dtype: type) -> None:
+        self.dtype = np.dtype(dtype)
+        self.shape: tuple[int, ...] | None = None
+        self._blocks: list[np.ndarray | None] = []
+        self._per_block = 1
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, frame: np.ndarray) -> None:
+        if self.shape is None:
+            self.shape = tuple(frame.shape)
+            nbytes = max(1, int(np.prod(self.shape)) * self.dtype.itemsize)
+            self._per_block = int(min(self.MAX_BLOCK_FRAMES, max(1, -(-self.BLOCK_BYTES // nbytes))))
+        if frame.shape != self.shape:  # callers check sizes first; this guards the store itself
+            raise ValueError(f"frame shape {frame.shape} != {self.shape}")
+        block, row = divmod(self._n, self._per_block)
+        if row == 0:
+            self._blocks.append(np.empty((self._per_block, *self.shape), dtype=self.dtype))
+        self._blocks[block][row] = frame
+        self._n += 1
+
+    def drain(self, indices: np.ndarray, empty_shape: tuple[int, ...]) -> np.ndarray:
+        """Frames at ``indices`` (strictly increasing) as one array; the store is emptied as it goes."""
+        idx = np.asarray(indices, dtype=np.int64)
+        if idx.size > 1 and np.any(np.diff(idx) <= 0):
+            raise ValueError("drain indices must be strictly increasing")
+        out = np.empty((idx.size, *(self.shape or empty_shape)), dtype=self.dtype)
+        blocks = idx // self._per_block
+        bounds = np.searchsorted(blocks, np.arange(len(self._blocks) + 1))  # indices sorted -> one run per block
+        for b in range(len(self._blocks)):
+            i0, i1 = int(bounds[b]), int(bounds[b + 1])
+            if i1 > i0:
+                # Straight into the output: fancy indexing, or take's default mode="raise", would first
+                # build a block-sized temporary. The indices are valid by construction.
+                np.take(self._blocks[b], idx[i0:i1] - b * self._per_block, axis=0, out=out[i0:i1], mode="clip")
+            self._blocks[b] = None  # every later index is in a later block
+        self._blocks.clear()
+        self._n = 0
+        return out
 
 
 # --- episodes -----------------------------------------------------------------------------------
@@ -282,9 +331,9 @@ class _Collected:
 
     color_ns: list[int] = field(default_factory=list)
     color_index: list[int] = field(default_factory=list)
-    rgb: list[np.ndarray | None] = field(default_factory=list)
+    rgb: _FrameStore = field(default_factory=lambda: _FrameStore(np.uint8))
     depth_ns: list[int] = field(default_factory=list)
-    depth: list[np.ndarray | None] = field(default_factory=list)
+    depth: _FrameStore = field(default_factory=lambda: _FrameStore(np.uint16))
     depth_index: list[int] = field(default_factory=list)
     joint_ns: list[int] = field(default_factory=list)
     joint_raw: list[np.ndarray] = field(default_factory=list)  # (n_arms * 8,) per reading
@@ -341,7 +390,7 @@ class _EpisodeIngest:
         clocks = {t: _Clock(rec.path, t) for t in (color_topic, TOPIC_DEPTH, TOPIC_JOINTS)}
         start, end = window if window is not None else (None, None)
         for raw in rec.messages([color_topic, TOPIC_DEPTH, TOPIC_JOINTS], start_log_ns=start, end_log_ns=end):
-            msg, t, where = self.images.stamp(raw)
+            msg, t, where = self.images.decode(raw)
             c.max_lag_ns = max(c.max_lag_ns, abs(raw.log_time_ns - t))
             fresh = clocks[raw.topic].accept(t, raw.index)
             if raw.topic == color_topic:
@@ -417,9 +466,11 @@ class _EpisodeIngest:
             window = (span.start_ns - pad if span.start_ns is not None else None,
                       span.stop_ns + pad if span.stop_ns is not None else None)
         c = self.collect(window)
-        if window is not None and c.max_lag_ns > MAX_WINDOW_LAG_NS:
-            log.info("%s: log times differ from stamps by up to %.3f s; re-reading without a time window",
-                     span.label, c.max_lag_ns / 1e9)
+        if window is not None and (c.max_lag_ns > MAX_WINDOW_LAG_NS or c.frames_in == 0):
+            # The window is on log time, the span on stamps: if they disagree by a lot (or the window
+            # found nothing at all), the window may have missed frames; read everything instead.
+            log.info("%s: log times differ from stamps by up to %.3f s (%d frames in the window); re-reading "
+                     "without a time window", span.label, c.max_lag_ns / 1e9, c.frames_in)
             c = None  # free the first pass's frames before the second
             c = self.collect(None)
         return self.assemble(c)
@@ -502,14 +553,12 @@ class _EpisodeIngest:
             else:
                 joints_rad[arm] = np.zeros((keep.size, N_ARM_JOINTS))
                 gripper_width_m[arm] = np.zeros(keep.size)
-            stats[arm] = self._arm_stats(arm, joint_ns, enc, c.nan_readings.get(arm, 0))
+            stats[arm] = self._arm_stats(joint_ns, enc, c.nan_readings.get(arm, 0))
 
         hw = self.images.size[self.color_topic]
         intrinsics = self.intrinsics(hw)
-        rgb = np.empty((keep.size, hw[0], hw[1], 3), dtype=np.uint8)
-        _release_into(c.rgb, keep, rgb)
-        depth = np.empty((keep.size, hw[0], hw[1]), dtype=np.uint16)
-        _release_into(c.depth, match[keep], depth)
+        rgb = c.rgb.drain(keep, (*hw, 3))
+        depth = c.depth.drain(match[keep], hw)
         if any(drops.values()):
             log.info("%s: %d of %d frames kept; drops %s", span.label, keep.size, frames_in, drops)
         return IngestedEpisode(
@@ -536,9 +585,14 @@ class _EpisodeIngest:
         period = float(np.median(np.diff(color_ns)))
         return int((stop - last_color_ns) // period) if period > 0 else 0
 
-    def _arm_stats(self, arm: str, joint_ns: np.ndarray, enc: np.ndarray, nan_readings: int) -> dict[str, Any]:
+    def _arm_stats(self, joint_ns: np.ndarray, enc: np.ndarray, nan_readings: int) -> dict[str, Any]:
         """Raw-encoder statistics over the readings inside the span, for the filter (frozen / NaN checks)."""
-        inside = np.array([self._in_span(int(t)) for t in joint_ns.tolist()], dtype=bool)
+        s = self.span
+        inside = np.ones(joint_ns.shape[0], dtype=bool)
+        if s.start_ns is not None:
+            inside &= joint_ns >= s.start_ns
+        if s.stop_ns is not None:
+            inside &= joint_ns <= s.stop_ns
         e, ts = enc[inside], joint_ns[inside]
         n = int(e.shape[0])
         out: dict[str, Any] = {"n_readings": n, "nan_readings": int(nan_readings)}
@@ -611,36 +665,34 @@ def read_reference(
         decoder = MessageDecoder(path)
         images = _ImageReader(rec, decoder)
         clocks = {t: _Clock(path, t) for t in topics}
-        frames: dict[str, tuple[list[int], list[np.ndarray | None]]] = {t: ([], []) for t in topics}
+        stamps: dict[str, list[int]] = {t: [] for t in topics}
+        stores = {t: _FrameStore(np.uint16 if t == TOPIC_DEPTH else np.uint8) for t in topics}
         for raw in rec.messages(topics):
-            msg, t, where = images.stamp(raw)
+            msg, t, where = images.decode(raw)
             if not clocks[raw.topic].accept(t, raw.index):
                 continue
             img = images.depth(raw, msg, where) if raw.topic == TOPIC_DEPTH else images.color(raw, msg, where)
             if intrinsics is not None:
                 _check_intrinsics(intrinsics, img.shape[:2], where, "the recordings' camera")
-            frames[raw.topic][0].append(t)
-            frames[raw.topic][1].append(img)
-        d_ns, d_img = frames[TOPIC_DEPTH]
-        if not d_img:
+            stamps[raw.topic].append(t)
+            stores[raw.topic].append(img)
+        depth_store = stores[TOPIC_DEPTH]
+        if not len(depth_store):
             raise InputError("no depth frames could be read", file=path, topic=TOPIC_DEPTH)
-        h, w = d_img[0].shape
+        hw = images.size[TOPIC_DEPTH]
         if color_topic is None:
-            out = np.empty((len(d_img), h, w), dtype=np.uint16)
-            _release_into(d_img, np.arange(len(d_img)), out)
-            return out
-        c_ns, c_img = frames[color_topic]
-        match = _pair_by_stamp(np.asarray(c_ns, dtype=np.int64), np.asarray(d_ns, dtype=np.int64))
+            return depth_store.drain(np.arange(len(depth_store)), hw)
+        match = _pair_by_stamp(np.asarray(stamps[color_topic], dtype=np.int64),
+                               np.asarray(stamps[TOPIC_DEPTH], dtype=np.int64))
         keep = np.flatnonzero(match >= 0)
         if keep.size == 0:
             raise InputError("no colour frame has a depth frame at the same stamp", file=path, topic=color_topic)
-        if c_img[int(keep[0])].shape[:2] != (h, w):
-            raise InputError(f"colour is {c_img[0].shape[1]}x{c_img[0].shape[0]} (WxH) but depth is {w}x{h}",
-                             file=path, topic=color_topic)
-        depth = np.empty((keep.size, h, w), dtype=np.uint16)
-        _release_into(d_img, match[keep], depth)
-        rgb = np.empty((keep.size, h, w, 3), dtype=np.uint8)
-        _release_into(c_img, keep, rgb)
+        hw_c = images.size[color_topic]
+        if hw_c != hw:
+            raise InputError(f"colour is {hw_c[1]}x{hw_c[0]} (WxH) but depth is {hw[1]}x{hw[0]}", file=path,
+                             topic=color_topic, key="width")
+        depth = depth_store.drain(match[keep], hw)
+        rgb = stores[color_topic].drain(keep, (*hw, 3))
         return depth, rgb
 
     return _with_recording(path, salvage, read)

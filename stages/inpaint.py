@@ -9,7 +9,9 @@ visible, tried in this order:
    (collected by a cheap first pass, :class:`FirstSeen`);
 3. *reference*: the empty-workspace recording (``reference.mcap``), if any;
 4. OpenCV inpainting (Telea or Navier-Stokes) for pixels never seen at all; their depth stays 0
-   (invalid) rather than invented.
+   (invalid) rather than invented. The result is kept and reused while the pixel stays unseen
+   (a static part of the exoskeleton, its base, hides the same pixels in every frame, and
+   re-inpainting them each frame would cost tens of milliseconds for the same answer).
 
 A candidate is accepted only if its depth agrees with the frame: the filled surface must lie behind
 whatever occludes it now (``candidate depth >= current depth - tolerance``). A candidate closer to
@@ -82,6 +84,11 @@ def visible_for_learning(mask: np.ndarray, margin_px: int) -> np.ndarray:
     return ~dilate(mask, margin_px)
 
 
+def copy_where(dst: np.ndarray, src: np.ndarray, where: np.ndarray) -> None:
+    """``dst[where] = src[where]`` in place for (H, W[, C]) images (cv2.copyTo: ~100x faster than numpy here)."""
+    cv2.copyTo(src, where.view(np.uint8), dst)
+
+
 class FirstSeen:
     """First pass accumulator: colour and depth of each pixel at the first frame where it is visible."""
 
@@ -94,8 +101,8 @@ class FirstSeen:
         """Record pixels visible now and never seen before (call on frames in order)."""
         new = visible & ~self.seen
         if new.any():
-            np.copyto(self.rgb, rgb, where=new[..., None])
-            np.copyto(self.depth_mm, depth_mm, where=new)
+            copy_where(self.rgb, np.ascontiguousarray(rgb), new)
+            copy_where(self.depth_mm, np.ascontiguousarray(depth_mm), new)
             self.seen |= new
 
 
@@ -116,71 +123,67 @@ class TemporalInpainter:
         self._past_depth = np.zeros((height, width), dtype=np.uint16)
         self._past_seen = np.zeros((height, width), dtype=bool)
         self._first = first_seen
-        self._ref_rgb = reference_rgb
+        self._ref_rgb = None if reference_rgb is None else np.ascontiguousarray(reference_rgb, dtype=np.uint8)
         self._ref_depth = (
-            reference_depth_mm if reference_depth_mm is not None else np.zeros((height, width), dtype=np.uint16)
+            np.ascontiguousarray(reference_depth_mm, dtype=np.uint16) if reference_depth_mm is not None
+            else np.zeros((height, width), dtype=np.uint16)
         )
+        self._ref_valid = np.ones((height, width), dtype=bool)
+        self._no_depth = np.zeros((height, width), dtype=np.uint16)
+        self._spatial_rgb = np.zeros((height, width, 3), dtype=np.uint8)
+        self._spatial_done = np.zeros((height, width), dtype=bool)
 
-    def _depth_ok(self, cand_mm: np.ndarray, cur_mm: np.ndarray) -> np.ndarray:
-        """Candidate lies behind (or at) the current surface, or one of the two depths is unknown."""
-        cfg = self.config
-        cand = cand_mm.astype(np.float32)
-        cur = cur_mm.astype(np.float32)
-        return (cand == 0) | (cur == 0) | (cand >= cur - (cfg.depth_tol_mm + cfg.depth_tol_frac * cur))
+    def _candidates(self) -> list[tuple[FillSource, np.ndarray, np.ndarray, np.ndarray]]:
+        out = [(FillSource.PAST, self._past_rgb, self._past_depth, self._past_seen)]
+        if self._first is not None:
+            out.append((FillSource.FUTURE, self._first.rgb, self._first.depth_mm, self._first.seen))
+        if self._ref_rgb is not None:
+            out.append((FillSource.REFERENCE, self._ref_rgb, self._ref_depth, self._ref_valid))
+        out.append((FillSource.SPATIAL, self._spatial_rgb, self._no_depth, self._spatial_done))
+        return out
 
     def __call__(self, rgb: np.ndarray, depth_mm: np.ndarray, mask: np.ndarray) -> InpaintResult:
         """Fill ``mask`` (H, W) bool in ``rgb`` (H, W, 3) uint8 / ``depth_mm`` (H, W) uint16."""
         cfg = self.config
+        rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+        depth_mm = np.ascontiguousarray(depth_mm, dtype=np.uint16)
+        mask = np.ascontiguousarray(mask, dtype=bool)
         visible = visible_for_learning(mask, cfg.observe_margin_px)
-        np.copyto(self._past_rgb, rgb, where=visible[..., None])
-        np.copyto(self._past_depth, depth_mm, where=visible)
+        copy_where(self._past_rgb, rgb, visible)
+        copy_where(self._past_depth, depth_mm, visible)
         self._past_seen |= visible
 
-        out_rgb = np.array(rgb, dtype=np.uint8, copy=True)
-        out_depth = np.array(depth_mm, dtype=np.uint16, copy=True)
+        out_rgb = rgb.copy()
+        out_depth = depth_mm.copy()
         source = np.zeros(mask.shape, dtype=np.uint8)
-        idx = np.flatnonzero(mask)  # work on the masked pixels only: cost follows the mask's size
-        if idx.size == 0:
+        if not mask.any():
             return InpaintResult(out_rgb, out_depth, source)
-        cur = depth_mm.reshape(-1)[idx]
-        todo = np.ones(idx.size, dtype=bool)
-        chosen_rgb = np.zeros((idx.size, 3), dtype=np.uint8)
-        chosen_depth = np.zeros(idx.size, dtype=np.uint16)
-        chosen_src = np.full(idx.size, FillSource.SPATIAL, dtype=np.uint8)
-
-        candidates: list[tuple[FillSource, np.ndarray | None, np.ndarray, np.ndarray | None]] = [
-            (FillSource.PAST, self._past_rgb, self._past_depth, self._past_seen)
-        ]
-        if self._first is not None:
-            candidates.append((FillSource.FUTURE, self._first.rgb, self._first.depth_mm, self._first.seen))
-        if self._ref_rgb is not None:
-            candidates.append((FillSource.REFERENCE, self._ref_rgb, self._ref_depth, None))
-        for src, c_rgb, c_depth, c_seen in candidates:
-            c_d = c_depth.reshape(-1)[idx]
-            ok = todo & self._depth_ok(c_d, cur)
-            if c_seen is not None:
-                ok &= c_seen.reshape(-1)[idx]
+        # Whole-image masked copies (cv2) beat gathering the masked pixels (numpy fancy indexing).
+        cur = depth_mm.astype(np.float32)
+        lower = cur * (1.0 - cfg.depth_tol_frac) - cfg.depth_tol_mm  # candidate must be behind this
+        cur_unknown = depth_mm == 0
+        todo = mask.copy()
+        for src, c_rgb, c_depth, c_seen in self._candidates():
+            ok = todo & c_seen & (cur_unknown | (c_depth == 0) | (c_depth >= lower))
             if not ok.any():
                 continue
-            chosen_rgb[ok] = c_rgb.reshape(-1, 3)[idx[ok]]
-            chosen_depth[ok] = c_d[ok]
-            chosen_src[ok] = src
+            copy_where(out_rgb, c_rgb, ok)
+            copy_where(out_depth, c_depth, ok)
+            source[ok] = src
             todo &= ~ok
             if not todo.any():
                 break
-        # a pixel without a candidate may still get the reference *depth* (empty workspace behind it)
-        if todo.any() and self._ref_rgb is None:
-            ref_d = self._ref_depth.reshape(-1)[idx]
-            use = todo & self._depth_ok(ref_d, cur) & (ref_d > 0)
-            chosen_depth[use] = ref_d[use]
-
-        out_rgb.reshape(-1, 3)[idx] = chosen_rgb
-        out_depth.reshape(-1)[idx] = chosen_depth
-        source.reshape(-1)[idx] = chosen_src
         if todo.any():
-            holes = np.zeros(mask.shape, dtype=bool)
-            holes.reshape(-1)[idx[todo]] = True
-            out_rgb = spatial_inpaint(out_rgb, holes, cfg.spatial, cfg.spatial_radius_px)
+            out_rgb = spatial_inpaint(out_rgb, todo, cfg.spatial, cfg.spatial_radius_px)
+            out_depth[todo] = 0
+            source[todo] = FillSource.SPATIAL
+            copy_where(self._spatial_rgb, out_rgb, todo)
+            self._spatial_done |= todo
+        # a spatially inpainted pixel may still get the reference *depth* (empty workspace behind it)
+        if self._ref_rgb is None and self._ref_depth.any():
+            spatial = source == FillSource.SPATIAL
+            ref_ok = spatial & (self._ref_depth > 0) & (cur_unknown | (self._ref_depth >= lower))
+            copy_where(out_depth, self._ref_depth, ref_ok)
         return InpaintResult(out_rgb, out_depth, source)
 
 

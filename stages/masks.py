@@ -78,15 +78,23 @@ def dilate(mask: np.ndarray, px: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
 
 
+def foreground_limit(background_mm: np.ndarray, tol_mm: float, tol_frac: float) -> np.ndarray:
+    """uint16 threshold image: depth below it is "in front of the background"; 0 where the background is unknown."""
+    bg = background_mm.astype(np.float32)
+    limit = np.floor(bg - (tol_mm + tol_frac * bg))
+    return np.where(bg > 0, np.clip(limit, 0, 65535), 0).astype(np.uint16)
+
+
 def foreground_mask(depth_mm: np.ndarray, background_mm: np.ndarray, tol_mm: float, tol_frac: float) -> np.ndarray:
     """Pixels whose depth is clearly in front of the background; False where either depth is invalid (0).
 
-    Done in integer millimetres: ``depth < background - (tol_mm + tol_frac * background)``.
+    In millimetres: ``0 < depth < background - (tol_mm + tol_frac * background)``.
     """
-    bg = background_mm.astype(np.int32)
-    limit = bg - (tol_mm + tol_frac * bg).astype(np.int32)
-    d = depth_mm.astype(np.int32)
-    return (d > 0) & (bg > 0) & (d < limit)
+    return _fg(depth_mm, foreground_limit(background_mm, tol_mm, tol_frac))
+
+
+def _fg(depth_mm: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    return (depth_mm > 0) & (depth_mm < limit)
 
 
 def components_touching(candidates: np.ndarray, seeds: np.ndarray, min_px: int = 0) -> np.ndarray:
@@ -95,15 +103,16 @@ def components_touching(candidates: np.ndarray, seeds: np.ndarray, min_px: int =
     Components smaller than ``min_px`` are dropped even when seeded (sensor speckle).
     """
     cand = candidates.astype(np.uint8)
-    if not cand.any() or not seeds.any():
+    hit_px = seeds & candidates
+    if not hit_px.any():
         return np.zeros(candidates.shape, dtype=bool)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(cand, connectivity=8)
-    hit = np.unique(labels[seeds & candidates])
+    # plain labelling (no stats) is 5x faster; areas are counted only if a size filter is asked for
+    n, labels = cv2.connectedComponents(cand, connectivity=8)
     keep = np.zeros(n, dtype=bool)
-    keep[hit] = True
+    keep[labels[hit_px]] = True
     keep[0] = False  # label 0 is the background of the candidate image
     if min_px > 0:
-        keep &= stats[:, cv2.CC_STAT_AREA] >= min_px
+        keep &= np.bincount(labels.reshape(-1), minlength=n) >= min_px
     return keep[labels]
 
 
@@ -117,7 +126,11 @@ def seed_region(seed_parts_mask: np.ndarray, seed_depth_m: np.ndarray, fx: float
         return np.zeros(seed_parts_mask.shape, dtype=bool)
     z = float(np.median(seed_depth_m[seed_parts_mask]))
     px = int(round(fx * radius_m / max(z, 1e-3)))
-    return dilate(seed_parts_mask, px)
+    if px <= 0:
+        return seed_parts_mask.astype(bool, copy=True)
+    # a square search region: separable, so ~20x faster than a 70-px ellipse, and a hand fits either way
+    kernel = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
+    return cv2.dilate(seed_parts_mask.astype(np.uint8), kernel).astype(bool)
 
 
 def visible_exoskeleton(
@@ -133,13 +146,17 @@ def visible_exoskeleton(
     """
     if not exo_mask.any():
         return np.zeros(exo_mask.shape, dtype=bool)
-    exo_mm = np.where(exo_mask, exo_depth_m * 1000.0, 65535.0).astype(np.float32)
+    # uint16 mm, 65535 = no exoskeleton: erosion then takes the nearest exoskeleton surface around
+    exo_mm = np.full(exo_mask.shape, 65535, dtype=np.uint16)
+    np.copyto(exo_mm, (exo_depth_m * 1000.0).astype(np.uint16), where=exo_mask)
     if dilate_px > 0:
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
-        exo_mm = cv2.erode(exo_mm, kernel)  # nearest exoskeleton surface within the radius
-    grown = exo_mm < 65535.0
-    d = depth_mm.astype(np.float32)
-    in_front = (d > 0) & (d < exo_mm - (tol_mm + tol_frac * exo_mm))
+        exo_mm = cv2.erode(exo_mm, kernel)
+    grown = exo_mm < 65535
+    # "clearly in front": nearer than the exoskeleton by the tolerance (integer mm, no float image)
+    limit = exo_mm.astype(np.int32)
+    limit -= (tol_mm + tol_frac * limit).astype(np.int32)
+    in_front = (depth_mm > 0) & (depth_mm < limit)
     return grown & ~in_front
 
 
@@ -147,32 +164,61 @@ def static_background_depth(
     depth_samples_mm: Iterable[np.ndarray],
     exclude_masks: Iterable[np.ndarray | None] | None = None,
     reference_mm: np.ndarray | None = None,
+    quantile: float = 0.9,
 ) -> np.ndarray:
-    """Per-pixel median of valid depth over a few sample frames: the episode's static scene.
+    """The depth of what lies *behind* the human at each pixel, from a few sample frames and the reference.
 
-    A pixel sample is ignored when invalid (0) or inside its ``exclude_masks`` entry (the rendered
-    exoskeleton: certainly not background). Where no sample is left the ``reference_mm`` (empty
-    workspace) is used, else 0 (unknown). The caller bounds memory by passing a fixed number of
-    samples (e.g. 24 evenly spaced frames), not the whole episode.
+    Per pixel, the ``quantile`` of the valid samples (0.9: nearly the farthest surface seen, robust
+    to a noisy outlier), then the farther of that and the empty-workspace ``reference_mm``. The
+    human moves and is always *in front of* the scene, so the far end of what a pixel shows over an
+    episode is the scene; a median would take the human for background wherever an arm stays more
+    than half of the time (the upper arms near the image border do). Where the reference is farther
+    than the episode's samples (a pixel covered in every sample) the reference wins. Objects that
+    the reference lacks then count as foreground, which only matters where they touch the hand, and
+    even then they are refilled with their own last appearance by the temporal inpainter.
+
+    A sample is ignored when invalid (0) or inside its ``exclude_masks`` entry (the rendered
+    exoskeleton). 0 where nothing is known. ``quantile=0.5`` gives the median (static objects win).
+    The caller bounds memory by passing a fixed number of samples (e.g. 24), not the whole episode.
     """
     samples = [np.asarray(d) for d in depth_samples_mm]
     if not samples:
         if reference_mm is None:
             raise InputError("static_background_depth needs at least one depth sample or a reference depth")
         return reference_mm.astype(np.uint16, copy=True)
-    stack = np.stack(samples).astype(np.float32)
-    stack[stack == 0] = np.nan
+    stack = np.stack(samples).astype(np.uint16)
     if exclude_masks is not None:
         for k, ex in enumerate(exclude_masks):
             if ex is not None:
-                stack[k][ex] = np.nan
-    valid_any = np.isfinite(stack).any(axis=0)
-    stack[:, ~valid_any] = 0.0  # keep nanmedian quiet on all-NaN columns
-    med = np.nanmedian(stack, axis=0)
-    out = np.where(valid_any, np.round(med), 0).astype(np.uint16)
+                stack[k][ex] = 0
+    out = quantile_nonzero(stack, quantile)
     if reference_mm is not None:
-        out = np.where(valid_any, out, reference_mm).astype(np.uint16)
+        out = np.maximum(out, np.asarray(reference_mm, dtype=np.uint16))
     return out
+
+
+def quantile_nonzero(stack_mm: np.ndarray, q: float) -> np.ndarray:
+    """Per-pixel order statistic ``floor(q * (k - 1))`` of the k non-zero values along axis 0; 0 where k = 0."""
+    s = np.where(stack_mm == 0, np.uint16(65535), stack_mm)
+    s.sort(axis=0)
+    k = np.count_nonzero(stack_mm, axis=0)
+    pick = np.floor(q * np.maximum(k - 1, 0)).astype(np.int64)
+    val = np.take_along_axis(s, pick[None], axis=0)[0]
+    return np.where(k > 0, val, 0).astype(np.uint16)
+
+
+def median_nonzero(stack_mm: np.ndarray) -> np.ndarray:
+    """Per-pixel median over axis 0 of the non-zero values of a (K, H, W) uint16 stack; 0 where all are 0.
+
+    Sorting with zeros mapped to the top (65535) puts the k valid values first, so the median is
+    the mean of elements (k-1)//2 and k//2: ~10x faster than ``np.nanmedian`` on float copies.
+    """
+    s = np.where(stack_mm == 0, np.uint16(65535), stack_mm)
+    s.sort(axis=0)
+    k = np.count_nonzero(stack_mm, axis=0)
+    lo = np.take_along_axis(s, np.maximum((k - 1) // 2, 0)[None], axis=0)[0].astype(np.uint32)
+    hi = np.take_along_axis(s, (k // 2).clip(max=stack_mm.shape[0] - 1)[None], axis=0)[0].astype(np.uint32)
+    return np.where(k > 0, (lo + hi + 1) // 2, 0).astype(np.uint16)
 
 
 @dataclass
@@ -201,6 +247,7 @@ class HumanMasker:
     ) -> None:
         self.config = config or MaskConfig()
         self.background_mm = np.asarray(background_mm, dtype=np.uint16)
+        self._fg_limit = foreground_limit(self.background_mm, self.config.fg_tol_mm, self.config.fg_tol_frac)
         self.fx = float(fx)
         self.segmenter = segmenter
         self.segmenter_threshold = float(segmenter_threshold)
@@ -225,7 +272,7 @@ class HumanMasker:
         cfg = self.config
         exo = visible_exoskeleton(exo_mask, exo_depth_m, depth_mm, cfg.exo_dilate_px, cfg.fg_tol_mm, cfg.fg_tol_frac)
         seeds = seed_region(seed_mask, exo_depth_m, self.fx, cfg.seed_radius_m)
-        fg = foreground_mask(depth_mm, self.background_mm, cfg.fg_tol_mm, cfg.fg_tol_frac)
+        fg = _fg(depth_mm, self._fg_limit)
         # The exoskeleton itself is masked anyway; removing it from the candidates splits a held
         # object (touching the gripper) from the hand (touching the handle).
         cand = fg & ~exo

@@ -73,10 +73,20 @@ def composite_visible(
 ) -> np.ndarray:
     """Blend ``robot_rgb`` over ``scene_rgb`` on the (already z-tested) ``visible`` pixels, edges feathered."""
     out = np.array(scene_rgb, dtype=np.uint8, copy=True)
-    box = bbox(visible, pad=feather_px + 1)
-    if box is None:
+    if not visible.any():
         return out
-    alpha = feather_alpha(visible[box], feather_px)[..., None]
-    blend = alpha * robot_rgb[box].astype(np.float32) + (1.0 - alpha) * out[box].astype(np.float32)
-    out[box] = np.clip(blend + 0.5, 0, 255).astype(np.uint8)
+    robot_rgb = np.ascontiguousarray(robot_rgb, dtype=np.uint8)
+    cv2.copyTo(robot_rgb, visible.view(np.uint8), out)  # interior: plain copy (fast)
+    if feather_px <= 0:
+        return out
+    box = bbox(visible, pad=feather_px + 1)
+    assert box is not None
+    vis = visible[box]
+    alpha = feather_alpha(vis, feather_px)
+    edge = vis & (alpha < 1.0)  # only the edge ring is blended: a few percent of the robot's pixels
+    a = alpha[edge][:, None]
+    scene_box = np.asarray(scene_rgb)[box]
+    blend = a * robot_rgb[box][edge].astype(np.float32) + (1.0 - a) * scene_box[edge].astype(np.float32)
+    out_box = out[box]
+    out_box[edge] = np.clip(blend + 0.5, 0, 255).astype(np.uint8)
     return out

@@ -17,8 +17,10 @@ be represented and are written as invalid (0) rather than as a false 4 m surface
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -52,7 +54,10 @@ def depth_encoder_config() -> Any:
     """LeRobot's depth encoder settings for the output (linear 12-bit codes, lossless HEVC)."""
     from lerobot.configs.video import DepthEncoderConfig
 
-    return DepthEncoderConfig(depth_min=DEPTH_MIN_M, depth_max=DEPTH_MAX_M, use_log=False, preset=DEPTH_PRESET)
+    # lossless=1 is LeRobot's default for depth (we must keep it: the codes must survive exactly);
+    # log-level=error stops x265 printing a banner per episode.
+    return DepthEncoderConfig(depth_min=DEPTH_MIN_M, depth_max=DEPTH_MAX_M, use_log=False, preset=DEPTH_PRESET,
+                              extra_options={"x265-params": "lossless=1:log-level=error"})
 
 
 @dataclass
@@ -187,6 +192,12 @@ class LeRobotWriter:
     ) -> None:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+        # SVT-AV1 prints a banner per episode unless told otherwise (1 = errors only); a user's setting wins.
+        os.environ.setdefault("SVT_LOG", "1")
+        with contextlib.suppress(Exception):  # libav's mp4 muxer reports every faststart pass at info level
+            import av
+
+            av.logging.set_level(av.logging.WARNING)
         self.root = Path(root)
         self.fps = int(fps)
         self.arms = list(arms)

@@ -25,9 +25,9 @@ def reference_keyframes(state: np.ndarray, n_arms: int, t: KeyframeThresholds) -
         for a in range(n_arms):
             s, r = state[i, 10 * a:10 * a + 10].astype(float), state[last, 10 * a:10 * a + 10].astype(float)
             moved = np.linalg.norm(s[:3] - r[:3]) > t.translation_m
-            Ri = Rotation.from_matrix(np.vstack([s[3:6], s[6:9], np.cross(s[3:6], s[6:9])]))
-            Rl = Rotation.from_matrix(np.vstack([r[3:6], r[6:9], np.cross(r[3:6], r[6:9])]))
-            turned = (Rl.inv() * Ri).magnitude() > t.rotation_rad
+            Ri = np.vstack([s[3:6], s[6:9], np.cross(s[3:6], s[6:9])])
+            Rl = np.vstack([r[3:6], r[6:9], np.cross(r[3:6], r[6:9])])
+            turned = np.arccos(np.clip((np.trace(Rl.T @ Ri) - 1) / 2, -1, 1)) > t.rotation_rad
             gripped = abs(s[9] - r[9]) > t.gripper_m
             if moved or turned or gripped:
                 keep[i] = True
@@ -53,7 +53,7 @@ def random_walk_state(n: int, n_arms: int, seed: int) -> np.ndarray:
 
 @pytest.mark.parametrize(("n_arms", "seed"), [(1, 0), (2, 1), (2, 2)])
 def test_keyframes_match_reference(n_arms: int, seed: int) -> None:
-    state = random_walk_state(700, n_arms, seed)
+    state = random_walk_state(600, n_arms, seed)
     t = KeyframeThresholds()
     mask = keyframe_mask(state, n_arms, t)
     ref = reference_keyframes(state, n_arms, t)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from mcap_writers import (
     T0_NS,
+    RecordingWriter,
     calibration,
     config,
     depth_pattern_mm,
@@ -17,8 +18,9 @@ from mcap_writers import (
     write_recording,
 )
 
+from schemas.calibration import Calibration, CameraIntrinsics
 from schemas.episode import IngestedEpisode
-from schemas.recording import TOPIC_COLOR_COMPRESSED, EpisodeSpan
+from schemas.recording import TOPIC_COLOR, TOPIC_COLOR_COMPRESSED, EpisodeSpan, encoder_joint_names
 from stages._mcap_decode import ImageMsg, Where, depth_to_mm
 from stages.ingest import ingest_episode, scan_episodes
 
@@ -214,8 +216,8 @@ def test_intrinsics_from_camera_info(tmp_path: Path) -> None:
     np.testing.assert_array_equal(ep.intrinsics.D, intrinsics().D)
     assert (ep.intrinsics.width, ep.intrinsics.height) == (8, 6)
     # calibration.yaml's camera wins over CameraInfo.
-    cal = calibration()
-    object.__setattr__(cal.camera, "K", np.array([[20.0, 0, 4], [0, 20.0, 3], [0, 0, 1]]))
+    K2 = np.array([[20.0, 0, 4], [0, 20.0, 3], [0, 0, 1]])
+    cal = Calibration(arms=calibration().arms, camera=CameraIntrinsics(width=8, height=6, K=K2))
     assert ingest(w.path, cal=cal).intrinsics.K[0, 0] == 20.0
 
 
@@ -260,3 +262,34 @@ def test_explicit_span_without_markers(tmp_path: Path) -> None:
     ep = ingest_episode(span, config(), calibration(), lower_limits())
     np.testing.assert_array_equal(ep.source_frame_index, [1, 2, 3])  # start <= stamp <= stop
     assert ep.frames_in == 3
+
+
+def test_frames_spanning_several_storage_blocks(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Tiny blocks (3 colour frames each) so that draining crosses block boundaries with drops in between.
+    import stages.ingest
+
+    monkeypatch.setattr(stages.ingest._FrameStore, "BLOCK_BYTES", 400)
+    missing = {2, 3, 7, 11}
+    w = write_recording(tmp_path / "b.mcap", n_frames=13, depth_offset_ns=lambda k: None if k in missing else 0)
+    ep = ingest(w.path)
+    kept = [k for k in range(13) if k not in missing]
+    assert ep.drops == {"no_depth": 4, "joint_gap": 0}
+    np.testing.assert_array_equal(ep.source_frame_index, kept)
+    np.testing.assert_array_equal(ep.rgb, np.stack([rgb_pattern(k) for k in kept]))
+    np.testing.assert_array_equal(ep.depth_mm, np.stack([depth_pattern_mm(k) for k in kept]))
+
+
+def test_raw_colour_wins_when_both_topics_are_present(tmp_path: Path) -> None:
+    p = tmp_path / "both.mcap"
+    with RecordingWriter(p, "json") as w:
+        for j in range(12):
+            w.write_joints(T0_NS - 40 * MS + 20 * MS * j, encoder_joint_names("left"), np.full(8, 0.5))
+            if j % 5 == 2:
+                k = j // 5
+                t = T0_NS + 100 * MS * k
+                w.write_color_compressed(t, np.zeros((6, 8, 3), np.uint8), "png")
+                w.write_color(t, rgb_pattern(k))
+                w.write_depth(t, depth_pattern_mm(k))
+    ep = ingest(p)
+    assert ep.n_frames == 2 and ep.encoder_stats["colour_topic"] == TOPIC_COLOR
+    np.testing.assert_array_equal(ep.rgb, np.stack([rgb_pattern(0), rgb_pattern(1)]))

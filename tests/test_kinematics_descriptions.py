@@ -76,6 +76,7 @@ def test_robot_and_exoskeleton_share_kinematics() -> None:
 
 
 def test_builtin_arm_matches_real_rizon4(shared_robots: Path) -> None:
+    assert resolve_urdf(str(shared_robots / "rizon4" / "rizon4.urdf")) == shared_robots / "rizon4" / "rizon4.urdf"
     real = _joints(shared_robots / "rizon4" / "rizon4.urdf")
     for name in [*ARM_JOINTS, "link7_to_flange"]:
         ours = _kinematic_facts(_joints(BUILTIN_URDFS["rizon4"])[name])
@@ -104,9 +105,9 @@ def test_packaged_files_match_generator(tmp_path: Path) -> None:
             assert [line for line in a if line.startswith("f ")] == [line for line in b if line.startswith("f ")]
 
 
-def test_resolve_urdf_paths(tmp_path: Path, shared_robots: Path) -> None:
-    real = shared_robots / "rizon4" / "rizon4.urdf"
-    assert resolve_urdf(str(real)) == real
+def test_resolve_urdf_paths(tmp_path: Path) -> None:
+    plain = BUILTIN_URDFS["airexo2"]
+    assert resolve_urdf(str(plain)) == plain  # any existing URDF path is itself
     with pytest.raises(InputError, match="builtin:nope"):
         resolve_urdf("builtin:nope")
     missing = tmp_path / "missing.urdf"

@@ -67,19 +67,27 @@ def reference_pose(urdf: Path, link: str, values: dict[str, float]) -> np.ndarra
 
 # --- tests -------------------------------------------------------------------------------------------------
 
-def test_zero_pose_by_hand(shared_robots: Path) -> None:
+def urdf_for(which: str, request: pytest.FixtureRequest) -> Path:
+    """The real Rizon 4 from ../shared (skips when absent) or a builtin description."""
+    if which == "shared":
+        return request.getfixturevalue("shared_robots") / "rizon4" / "rizon4.urdf"
+    return resolve_urdf(which)
+
+
+@pytest.mark.parametrize("which", ["shared", "builtin:rizon4"])
+def test_zero_pose_by_hand(which: str, request: pytest.FixtureRequest) -> None:
     """Flange at q = 0, derived on paper from the Rizon 4 origins (Rz(pi) flips x and y of each offset)."""
     T_base_flange = np.array([[0, 0, 1, 0.136], [0, 1, 0, -0.11], [-1, 0, 0, 1.255], [0, 0, 0, 1.0]])
-    for urdf in (shared_robots / "rizon4" / "rizon4.urdf", resolve_urdf("builtin:rizon4")):
-        arm = ArmKinematics(urdf, ARM_JOINTS)
-        np.testing.assert_allclose(arm.tcp_pose(np.zeros((1, 7)))[0], T_base_flange, atol=1e-12)
-        # joint1 = pi/2 turns the whole arm about the base z axis.
-        q = np.zeros((1, 7))
-        q[0, 0] = np.pi / 2
-        np.testing.assert_allclose(arm.tcp_pose(q)[0], rot([0, 0, 1], np.pi / 2) @ T_base_flange, atol=1e-12)
+    arm = ArmKinematics(urdf_for(which, request), ARM_JOINTS)
+    np.testing.assert_allclose(arm.tcp_pose(np.zeros((1, 7)))[0], T_base_flange, atol=1e-12)
+    # joint1 = pi/2 turns the whole arm about the base z axis.
+    q = np.zeros((1, 7))
+    q[0, 0] = np.pi / 2
+    np.testing.assert_allclose(arm.tcp_pose(q)[0], rot([0, 0, 1], np.pi / 2) @ T_base_flange, atol=1e-12)
 
 
-def test_explicit_product_one_config(shared_robots: Path) -> None:
+@pytest.mark.parametrize("which", ["shared", "builtin:rizon4", "builtin:airexo2"])
+def test_explicit_product_one_config(which: str, request: pytest.FixtureRequest) -> None:
     """The Rizon 4 chain written out term by term (numbers typed from the URDF)."""
     q = CONFIGS[1]
     z, y, pi = [0, 0, 1], [0, 1, 0], np.pi
@@ -91,13 +99,13 @@ def test_explicit_product_one_config(shared_robots: Path) -> None:
          @ trans(0, 0.03, 0.19) @ rot(y, q[5])
          @ trans(-0.055, 0.07, 0.11) @ rpy(0, -pi / 2, 0) @ rot(z, q[6])
          @ trans(0, 0, 0.081) @ rpy(0, 0, -pi))
-    arm = ArmKinematics(shared_robots / "rizon4" / "rizon4.urdf", ARM_JOINTS)
+    arm = ArmKinematics(urdf_for(which, request), ARM_JOINTS)
     np.testing.assert_allclose(arm.tcp_pose(q[None])[0], T, atol=1e-12)
 
 
 @pytest.mark.parametrize("which", ["shared", "builtin:rizon4", "builtin:airexo2"])
-def test_fk_matches_reference(which: str, shared_robots: Path) -> None:
-    urdf = shared_robots / "rizon4" / "rizon4.urdf" if which == "shared" else resolve_urdf(which)
+def test_fk_matches_reference(which: str, request: pytest.FixtureRequest) -> None:
+    urdf = urdf_for(which, request)
     offset = np.array([0.01, -0.02, 0.13])
     arm = ArmKinematics(urdf, ARM_JOINTS, tcp_link="flange", tcp_offset_m=offset)
     got = arm.tcp_pose(CONFIGS)

@@ -10,8 +10,9 @@ import open3d as o3d
 import pytest
 import trimesh
 
-from render.bench import BENCH_Q_RAD, bench_render, look_at, urdf_link_poses
+from render.bench import BENCH_Q_RAD, BENCH_T_CAMERA_BASE, bench_render, urdf_link_poses
 from render.renderer import Renderer, RenderResult, composite, part_poses_from_links
+from render.urdf_visuals import load_visuals
 from schemas.calibration import CameraIntrinsics
 
 W, H = 320, 180
@@ -44,13 +45,17 @@ def quad(x0: float, x1: float, y0: float, y1: float) -> tuple[np.ndarray, np.nda
     return v, np.array([[0, 1, 2], [0, 2, 3]])
 
 
-def pixel_rays_camera() -> np.ndarray:
+def pixel_rays_camera(D: np.ndarray | None = None) -> np.ndarray:
     """(H, W, 3) ray directions with z = 1 through pixel centres (OpenCV: integer coordinates)."""
-    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    if D is not None:
+        xy = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), K, D).reshape(H, W, 2)
+        return np.concatenate([xy, np.ones((H, W, 1))], axis=-1)
     return np.stack([(u - CX) / FX, (v - CY) / FY, np.ones((H, W))], axis=-1)
 
 
-def brute_force(meshes_camera: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+def brute_force(meshes_camera: list[tuple[np.ndarray, np.ndarray]],
+                D: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Reference: every pixel cast against all meshes (already in camera frame) in one Open3D scene.
 
     Returns z-depth (0 = miss) and the index of the mesh hit (-1 = miss).
@@ -58,7 +63,7 @@ def brute_force(meshes_camera: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.
     scene = o3d.t.geometry.RaycastingScene()
     for v, t in meshes_camera:
         scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(t.astype(np.uint32)))
-    d = pixel_rays_camera().reshape(-1, 3)
+    d = pixel_rays_camera(D).reshape(-1, 3)
     d_unit = d / np.linalg.norm(d, axis=1, keepdims=True)
     rays = np.concatenate([np.zeros_like(d_unit), d_unit], axis=1).astype(np.float32)
     out = scene.cast_rays(o3d.core.Tensor(rays))
@@ -109,8 +114,8 @@ def test_vertex_of_moved_part_projects_with_K() -> None:
 
 
 def test_distorted_camera_matches_cv2_project_points() -> None:
-    D = np.array([-0.12, 0.05, 0.001, -0.002, 0.0])
-    centre = np.array([0.35, -0.2, 1.0])  # off-axis, where distortion moves pixels visibly
+    D = np.array([-0.3, 0.1, 0.001, -0.002, 0.0])
+    centre = np.array([0.45, -0.25, 1.0])  # off-axis, where distortion moves pixels visibly
     r = Renderer(intrinsics(D))
     pid = r.add_part("dot", *quad(-0.006, 0.006, -0.006, 0.006), (1, 1, 1))
     res = r.render({pid: pose(t=tuple(centre))})
@@ -187,7 +192,7 @@ def test_part_ids_occlusion_and_hidden_parts() -> None:
     res = r.render({near: pose(t=(0, 0, 1.0)), far: pose(t=(0, 0, 1.5))})
     c = (int(round(CY)), int(round(CX)))
     assert res.part_id[c] == near and res.depth_m[c] == pytest.approx(1.0, abs=1e-6)
-    ring = (int(round(CY)), int(round(CX + FX * 0.15 / 1.5)))  # beyond the near quad, inside the far one
+    ring = (int(round(CY)), int(round(CX + FX * 0.25 / 1.5)))  # beyond the near quad, inside the far one
     assert res.part_id[ring] == far and res.depth_m[ring] == pytest.approx(1.5, abs=1e-6)
     assert res.part_id[0, 0] == -1 and res.depth_m[0, 0] == 0 and not res.rgb[0, 0].any()
     assert np.array_equal(res.mask, res.part_id >= 0) and np.array_equal(res.mask, res.depth_m > 0)
@@ -198,7 +203,7 @@ def test_part_ids_occlusion_and_hidden_parts() -> None:
         r.render({3: pose()})
 
 
-def test_moving_a_part_equals_rebuilding_it_at_the_new_pose(shared_robots, tmp_path) -> None:
+def test_moving_a_part_equals_rebuilding_it_at_the_new_pose(shared_robots) -> None:
     mesh = trimesh.load(shared_robots / "rizon4" / "meshes" / "visual" / "link2.obj", force="mesh")
     T = pose(rot("z", 0.9) @ rot("x", 2.1), (0.05, -0.02, 0.6))
     moved = Renderer(intrinsics())
@@ -215,39 +220,44 @@ def test_moving_a_part_equals_rebuilding_it_at_the_new_pose(shared_robots, tmp_p
     assert np.abs(ra.rgb[both].astype(int) - rb.rgb[both]).max() <= 3
 
 
-@pytest.mark.parametrize("case", ["general", "crosses_near_plane", "camera_inside_hull"])
-def test_culling_loses_no_pixel_against_brute_force(shared_robots, case) -> None:
+@pytest.mark.parametrize("case", ["general", "crosses_near_plane", "camera_inside_hull", "distorted_cut_by_border"])
+def test_culling_loses_no_pixel_against_brute_force(shared_robots, case: str) -> None:
     mesh = trimesh.load(shared_robots / "rizon4" / "meshes" / "visual" / "link6.obj", force="mesh")
     v, t = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    if case == "general":
+    D = None
+    if case == "distorted_cut_by_border":
+        D = np.array([-0.25, 0.08, 0.001, 0.001, 0.0])
+        T = pose(rot("y", 0.6) @ rot("x", -0.5), (0.3, -0.12, 0.4))  # runs off the right edge of the image
+    elif case == "general":
         T = pose(rot("y", -1.1) @ rot("z", 0.4), (0.1, 0.05, 0.45))
     elif case == "crosses_near_plane":
-        T = pose(rot("x", 1.4), (0.0, 0.02, 0.02))  # part of the link is behind the camera
+        # A 2 m bar starting 45 cm behind the camera plane and running off to the vanishing point.
+        bar = trimesh.creation.box(extents=(0.05, 0.05, 2.0))
+        v, t, T = np.asarray(bar.vertices), np.asarray(bar.faces), pose(rot("y", 0.3) @ rot("x", 0.2), (0.3, 0.1, 0.5))
     else:
         # A "room" (open box, inside faces) around the camera: every direction may see it.
         room = trimesh.creation.box(extents=(4, 3, 5))
         v, t, T = np.asarray(room.vertices), np.asarray(room.faces), pose(rot("y", 0.3), (0.2, -0.1, 0.5))
-    r = Renderer(intrinsics())
+    r = Renderer(intrinsics(D))
     pid = r.add_part("p", v, t, (0.5, 0.5, 0.5))
     res = r.render({pid: T})
-    z_ref, _ = brute_force([(transform(v, T), t)])
-    assert (z_ref > 0).sum() > 1000
+    z_ref, _ = brute_force([(transform(v, T), t)], D)
+    assert (z_ref > 0).sum() > 1000 and ((z_ref == 0).any() or case == "camera_inside_hull")
     assert np.count_nonzero(res.mask != (z_ref > 0)) <= 3
     both = res.mask & (z_ref > 0)
     np.testing.assert_allclose(res.depth_m[both], z_ref[both], rtol=1e-4, atol=1e-5)
 
 
-def test_real_robot_render_matches_brute_force_and_is_fast_enough(shared_robots, tmp_path) -> None:
+def test_real_robot_render_matches_brute_force_and_is_fast_enough(shared_robots, tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("AIREXO_MESH_CACHE", str(tmp_path))  # bench_render uses the default cache
     urdf = shared_robots / "rizon4" / "rizon4.urdf"
     r = Renderer(intrinsics(), first_part_id=5)
     link_parts = r.add_urdf(urdf, cache_dir=tmp_path)
     assert sorted(link_parts) == ["base_link", *[f"link{i}" for i in range(1, 8)]]
-    T_camera_base = look_at(np.array([1.1, -0.35, 0.75]), np.array([0.35, 0.0, 0.3]))
+    T_camera_base = BENCH_T_CAMERA_BASE
     link_poses = urdf_link_poses(urdf, BENCH_Q_RAD)
     poses = part_poses_from_links(link_parts, T_camera_base, link_poses)
     res = r.render(poses)
-    from render.urdf_visuals import load_visuals
-
     meshes = [(transform(vis.vertices_link, T_camera_base @ link_poses[vis.link]), vis.triangles)
               for vis in load_visuals(urdf, cache_dir=tmp_path)]
     z_ref, gid = brute_force(meshes)
@@ -297,6 +307,19 @@ def test_per_triangle_colors_and_uint8_colors() -> None:
 
 
 # ------------------------------------------------------------------------------------ helpers
+
+
+def test_renderer_pickles_for_process_pools() -> None:
+    import pickle
+
+    r = Renderer(intrinsics(), first_part_id=3)
+    box = trimesh.creation.box(extents=(0.2, 0.2, 0.2))
+    pid = r.add_part("box", box.vertices, box.faces, (0.2, 0.4, 0.6))
+    T = pose(rot("x", 0.3), (0.0, 0.0, 1.0))
+    a = r.render({pid: T})
+    b = pickle.loads(pickle.dumps(r)).render({pid: T})
+    assert np.array_equal(a.depth_m, b.depth_m) and np.array_equal(a.part_id, b.part_id)
+    assert np.array_equal(a.rgb, b.rgb)
 
 
 def test_part_poses_from_links_composes_base_and_link_poses() -> None:

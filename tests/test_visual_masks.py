@@ -122,7 +122,7 @@ def test_static_background_depth_median_excludes_exo_and_invalid() -> None:
     ex[1, 1] = True
     ref = np.full((2, 2), 1234, np.uint16)
     d = np.array([[0, 0], [0, 0]], np.uint16)
-    out = static_background_depth([a, b, c, d], [None, None, None, ex], reference_mm=ref)
+    out = static_background_depth([a, b, c, d], [None, None, None, ex], reference_mm=None, quantile=0.5)
     assert out[0, 0] == 1000 and out[0, 1] == 1000 and out[1, 0] == 1000
     # pixel excluded / invalid everywhere -> reference
     out2 = static_background_depth([d, d], None, reference_mm=ref)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from .sparse import SparseResNet, SparseTensor, TorchBackend, cell_means
+from .sparse import CoordinateCache, SparseResNet, SparseTensor, TorchBackend, cell_means
 
 
 def idw_interpolate(seeds: Tensor, refs: Tensor, ref_feats: Tensor, k: int = 3, eps: float = 1e-6) -> Tensor:
@@ -95,14 +95,10 @@ class SpatialAligner(nn.Module):
         self.max_num_tokens = max_num_tokens
         self.out_channels = out_channels
         self.mlp = SharedMLP(mlp_channels, bn_momentum)
-        self.net = SparseResNet(
-            mlp_channels[-1], out_channels, planes, strides, dilations, None, bn_momentum, backend
-        )
+        self.net = SparseResNet(mlp_channels[-1], out_channels, planes, strides, dilations, None, bn_momentum, backend)
         self.pos = SparsePositionalEncoding(out_channels, voxel_size, pos_temperature)
 
-    def interpolate(
-        self, seeds: SparseTensor, seed_xyz: Tensor, ref_xyz: Tensor, ref_feats: Tensor
-    ) -> Tensor:
+    def interpolate(self, seeds: SparseTensor, seed_xyz: Tensor, ref_xyz: Tensor, ref_feats: Tensor) -> Tensor:
         """Per-seed interpolated dense features (N, C_dense); `ref_xyz` (B, m, 3), `ref_feats` (B, m, C)."""
         b = seeds.coords[:, 0]
         out = ref_feats.new_zeros(seed_xyz.shape[0], ref_feats.shape[-1])
@@ -116,7 +112,6 @@ class SpatialAligner(nn.Module):
         self,
         seeds: SparseTensor,
         seed_xyz: Tensor,
-        base_xyz: Tensor,
         ref_xyz: Tensor,
         ref_feats: Tensor,
         batch_size: int,
@@ -126,15 +121,17 @@ class SpatialAligner(nn.Module):
         Args:
             seeds: sparse-encoder output (geometric features at the seed points).
             seed_xyz: (N, 3) metric position of every seed (mean of its points).
-            base_xyz: (N0, 3) mean position of every input voxel (stride 1), for token positions.
             ref_xyz: (B, m, 3) reference coordinates of the dense features.
             ref_feats: (B, m, C) dense features.
         """
         sem = self.interpolate(seeds, seed_xyz, ref_xyz, ref_feats)
         fused = self.mlp(torch.cat([seeds.feats, sem], dim=1))
-        out = self.net(seeds.replace(fused))
+        # As in the reference implementation (a MinkowskiEngine tensor re-created from the seed coordinates),
+        # the seed coordinates (multiples of the encoder stride, in voxels) are a stride-1 grid here: conv1's
+        # dilation then reaches the neighbouring seeds, and the strides set the token cell size.
+        out = self.net(SparseTensor(feats=fused, stride=1, cache=CoordinateCache(seeds.coords, 1)))
         coords = out.coords
-        xyz = cell_means(out.cache, base_xyz, out.cache.base_stride, out.stride)
+        xyz = cell_means(out.cache, seed_xyz, 1, out.stride)
         pos = self.pos(xyz)
         T = self.max_num_tokens
         tokens = out.feats.new_zeros(batch_size, T, self.out_channels)
@@ -151,4 +148,3 @@ class SpatialAligner(nn.Module):
         pad[b[keep], rank[keep]] = False
         self.last_num_tokens = counts.detach()
         return tokens, pos_emb, pad
-

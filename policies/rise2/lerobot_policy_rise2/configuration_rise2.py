@@ -107,7 +107,10 @@ class RISE2Config(PreTrainedConfig):
         aligner_mlp: Channel sizes of the shared MLP including its input (sparse_out_dim + dense_out_dim);
             paper (256, 256, 256), i.e. two Linear-BN-ReLU layers.
         aligner_planes: Output channels of the aligner's conv1..conv4 (residual basic blocks).
-        aligner_strides: Strides of the aligner's conv1..conv4.
+        aligner_strides: Strides of the aligner's conv1..conv4. As in the reference implementation, this
+            network sees the seed coordinates (multiples of the encoder stride 4, in voxels) as a stride-1
+            grid, so conv1 (stride 4, dilation 4) keeps the seed set and reaches the neighbouring seeds, and
+            the tokens end up on 4*2*2*2 = 32-voxel cells (16 cm with 5 mm voxels).
         aligner_dilations: Dilations of the aligner's conv1..conv4.
         max_num_tokens: Upper bound of point tokens per sample after the aligner (extra tokens are dropped).
 
@@ -249,7 +252,9 @@ class RISE2Config(PreTrainedConfig):
         if self.sparse_backend not in ("torch", "spconv", "minkowski"):
             raise ValueError(f"sparse_backend must be 'torch', 'spconv' or 'minkowski', got {self.sparse_backend!r}")
         if self.dense_backbone not in DENSE_DEFAULT_RESIZE_WH:
-            raise ValueError(f"dense_backbone must be one of {list(DENSE_DEFAULT_RESIZE_WH)}, got {self.dense_backbone!r}")
+            raise ValueError(
+                f"dense_backbone must be one of {list(DENSE_DEFAULT_RESIZE_WH)}, got {self.dense_backbone!r}"
+            )
         if self.dense_finetune not in ("auto", "lora", "full", "frozen"):
             raise ValueError(f"dense_finetune must be auto/lora/full/frozen, got {self.dense_finetune!r}")
         if self.dense_finetune == "lora" and self.dense_backbone != "dinov2":

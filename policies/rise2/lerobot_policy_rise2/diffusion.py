@@ -83,7 +83,9 @@ def timestep_embedding(t: Tensor, dim: int) -> Tensor:
 
 class Conv1dBlock(nn.Sequential):
     def __init__(self, in_ch: int, out_ch: int, kernel: int, n_groups: int) -> None:
-        super().__init__(nn.Conv1d(in_ch, out_ch, kernel, padding=kernel // 2), nn.GroupNorm(n_groups, out_ch), nn.Mish())
+        super().__init__(
+            nn.Conv1d(in_ch, out_ch, kernel, padding=kernel // 2), nn.GroupNorm(n_groups, out_ch), nn.Mish()
+        )
 
 
 class CondResBlock1d(nn.Module):
@@ -137,9 +139,7 @@ class ConditionalUnet1D(nn.Module):
                 )
             )
         mid = down_dims[-1]
-        self.mid = nn.ModuleList(
-            [CondResBlock1d(mid, mid, cond_dim, kernel_size, n_groups) for _ in range(2)]
-        )
+        self.mid = nn.ModuleList([CondResBlock1d(mid, mid, cond_dim, kernel_size, n_groups) for _ in range(2)])
         self.up = nn.ModuleList()
         rev = list(reversed(down_dims))
         for a, b in zip(rev[:-1], rev[1:], strict=True):

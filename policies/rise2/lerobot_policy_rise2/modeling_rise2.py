@@ -21,10 +21,9 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor, nn
-
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
+from torch import Tensor, nn
 
 from .aligner import SpatialAligner
 from .configuration_rise2 import RISE2Config
@@ -93,9 +92,7 @@ class _Block(nn.Module):
     def __init__(self, d_model: int, n_heads: int, dim_ff: int, dropout: float) -> None:
         super().__init__()
         self.attn = nn.MultiheadAttention(d_model, n_heads, dropout=dropout, batch_first=True)
-        self.ff = nn.Sequential(
-            nn.Linear(d_model, dim_ff), nn.ReLU(), nn.Dropout(dropout), nn.Linear(dim_ff, d_model)
-        )
+        self.ff = nn.Sequential(nn.Linear(d_model, dim_ff), nn.ReLU(), nn.Dropout(dropout), nn.Linear(dim_ff, d_model))
         self.norm1 = nn.LayerNorm(d_model)
         self.norm2 = nn.LayerNorm(d_model)
         self.drop1 = nn.Dropout(dropout)
@@ -211,7 +208,7 @@ class RISE2Model(nn.Module):
         h, w = dense.shape[-2:]
         ref_xyz = pooled_point_map(pts, valid, (h, w))
         ref_feats = dense.flatten(2).transpose(1, 2)
-        tokens, pos, pad = self.aligner(seeds, seed_xyz, voxel_xyz, ref_xyz, ref_feats, B)
+        tokens, pos, pad = self.aligner(seeds, seed_xyz, ref_xyz, ref_feats, B)
         self.last_stats = {
             "num_voxels": coords.shape[0] / B,
             "num_seeds": seeds.feats.shape[0] / B,
@@ -296,7 +293,9 @@ class RISE2Policy(PreTrainedPolicy):
                 raise ValueError(f"no depth input among the VISUAL features {list(visual)}")
             config.depth_key = cands[0]
         if config.rgb_key is None:
-            cands = [k for k, ft in visual.items() if k != config.depth_key and k not in depth_keys and ft.shape[0] == 3]
+            cands = [
+                k for k, ft in visual.items() if k != config.depth_key and k not in depth_keys and ft.shape[0] == 3
+            ]
             if not cands:
                 raise ValueError(f"no 3-channel colour input among the VISUAL features {list(visual)}")
             config.rgb_key = cands[0]

@@ -127,24 +127,28 @@ class CoordinateCache:
         pairs: list[tuple[Tensor, Tensor] | None] = []
         identity = None
         step = dilation * stride_in
-        for i, off in enumerate(kernel_offsets(kernel_size)):
-            if stride_in == stride_out and off == (0, 0, 0):
+        offsets = kernel_offsets(kernel_size)
+        off = torch.tensor(offsets, dtype=torch.long, device=out_coords.device) * step  # (K, 3)
+        q = out_coords.unsqueeze(0).repeat(len(offsets), 1, 1)  # (K, N_out, 4)
+        q[..., 1:] += off[:, None, :]
+        qk = hash_coords(q.reshape(-1, 4)).view(len(offsets), -1)
+        if n_in:
+            pos = torch.searchsorted(in_keys, qk).clamp_(max=n_in - 1)
+            found = in_keys[pos] == qk
+        else:
+            pos = torch.zeros_like(qk)
+            found = torch.zeros_like(qk, dtype=torch.bool)
+        any_found = found.any(dim=1).tolist()
+        for i, o in enumerate(offsets):
+            if stride_in == stride_out and o == (0, 0, 0):
                 identity = i
                 idx = torch.arange(n_in, device=in_keys.device)
                 pairs.append((idx, idx))
-                continue
-            q = out_coords.clone()
-            q[:, 1] += off[0] * step
-            q[:, 2] += off[1] * step
-            q[:, 3] += off[2] * step
-            qk = hash_coords(q)
-            pos = torch.searchsorted(in_keys, qk).clamp_(max=max(n_in - 1, 0))
-            found = in_keys[pos] == qk if n_in else torch.zeros_like(qk, dtype=torch.bool)
-            if not bool(found.any()):
+            elif not any_found[i]:
                 pairs.append(None)
-                continue
-            out_idx = torch.nonzero(found, as_tuple=True)[0]
-            pairs.append((pos[out_idx], out_idx))
+            else:
+                out_idx = torch.nonzero(found[i], as_tuple=True)[0]
+                pairs.append((pos[i, out_idx], out_idx))
         km = KernelMap(pairs=pairs, n_out=out_coords.shape[0], identity_offset=identity)
         self.kernel_maps[key] = km
         return km

@@ -81,8 +81,11 @@ def make_synthetic_dataset(root: str | Path, spec: SyntheticSpec | None = None, 
     W, H = spec.width, spec.height
     K = synthetic_intrinsics(W, H)
     dim = 10 * spec.n_arms
-    names = [f"{arm}_{n}" for arm in ("left", "right")[: spec.n_arms] for n in
-             ("x", "y", "z", "r0", "r1", "r2", "r3", "r4", "r5", "gripper")]
+    names = [
+        f"{arm}_{n}"
+        for arm in ("left", "right")[: spec.n_arms]
+        for n in ("x", "y", "z", "r0", "r1", "r2", "r3", "r4", "r5", "gripper")
+    ]
     features = {
         "observation.images.global": {"dtype": "video", "shape": (H, W, 3), "names": ["height", "width", "channels"]},
         "observation.images.global_depth": {
@@ -121,8 +124,9 @@ def make_synthetic_dataset(root: str | Path, spec: SyntheticSpec | None = None, 
                 states[t, 10 * k : 10 * k + 10] = np.concatenate([pos, _rot6d_z(theta), [grip]])
         for t in range(n):
             boxes = [(target, 0.06, (200, 40, 40))]
-            boxes += [(states[t, 10 * k : 10 * k + 3].astype(np.float64), 0.025, (40, 40, 200)) for k in
-                      range(spec.n_arms)]
+            boxes += [
+                (states[t, 10 * k : 10 * k + 3].astype(np.float64), 0.025, (40, 40, 200)) for k in range(spec.n_arms)
+            ]
             rgb, depth_m = _render(K, W, H, boxes)
             ds.add_frame(
                 {

@@ -1,0 +1,144 @@
+"""Classifier two-sample test (C2ST): can a small classifier tell A's samples from B's on held-out data?
+
+Held-out accuracy near 0.5 means the two sets are indistinguishable *to this classifier*; near 1
+means a trivial cue separates them (Lopez-Paz & Oquab, "Revisiting classifier two-sample tests").
+
+Choices, and why:
+
+* **Classifier**: L2-regularised logistic regression on standardised features *and their squares*
+  (so a change in spread, not only in mean, is detectable), fitted with L-BFGS. Convex, so
+  deterministic and free of training-schedule knobs; cheap on two CPU cores; no scikit-learn needed.
+* **Held-out split by episode**: frames of one episode are near-duplicates, so a random frame split
+  would let the classifier recognise an *episode* it saw in training and score above 0.5 even for
+  two samples of the same distribution. Folds are therefore whole episodes (or, when a side has
+  fewer episodes than folds, contiguous time blocks), and every sample is predicted once by the
+  model that did not see its fold (cross-fitting: all samples count towards the test).
+* **Balanced classes**: the larger side is subsampled to the smaller one's size, so chance is
+  exactly 0.5.
+* **Interval**: Wilson score interval on the held-out accuracy. It treats predictions as
+  independent; frames of an episode are not, so read it as a lower bound on the uncertainty.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.stats import binomtest
+
+MIN_PER_SIDE = 8
+"""Fewer samples per side than this and no test is run (the interval would be meaningless)."""
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval (95 % by default) for a binomial proportion."""
+    if n <= 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _expand(x: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    z = (x - mean) / std
+    z = np.clip(z, -8, 8)  # a few wild frames must not dominate the squares
+    return np.concatenate([z, z * z - 1.0], axis=1)
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float) -> np.ndarray:
+    """Weights ``w`` (last entry = bias) minimising mean log-loss + ``l2 * |w[:-1]|^2``."""
+    xb = np.concatenate([x, np.ones((x.shape[0], 1))], axis=1)
+    sign = 2.0 * y - 1.0
+
+    def loss(w: np.ndarray) -> tuple[float, np.ndarray]:
+        m = sign * (xb @ w)
+        # log(1 + exp(-m)) computed stably.
+        value = np.logaddexp(0.0, -m).mean() + l2 * float(w[:-1] @ w[:-1])
+        p = 0.5 * (1.0 - np.tanh(0.5 * m))  # = sigmoid(-m), stable for large |m|
+        grad = -(xb.T @ (sign * p)) / xb.shape[0]
+        grad[:-1] += 2.0 * l2 * w[:-1]
+        return value, grad
+
+    res = minimize(loss, np.zeros(xb.shape[1]), jac=True, method="L-BFGS-B", options={"maxiter": 500})
+    return res.x
+
+
+def _folds(groups: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """Fold id per sample: whole groups (episodes) per fold, or contiguous blocks when groups are too few."""
+    uniq = np.unique(groups)
+    if uniq.size >= k:
+        perm = rng.permutation(uniq)
+        fold_of = {g: i % k for i, g in enumerate(perm)}
+        return np.array([fold_of[g] for g in groups], dtype=int)
+    # Samples arrive in row order (episode, then time): contiguous blocks are time chunks.
+    order = np.lexsort((np.arange(groups.size), groups))
+    fold = np.empty(groups.size, dtype=int)
+    for i, block in enumerate(np.array_split(order, k)):
+        fold[block] = i
+    return fold
+
+
+def c2st(xa: np.ndarray, xb: np.ndarray, groups_a: np.ndarray | None = None, groups_b: np.ndarray | None = None,
+         *, folds: int = 5, l2: float = 0.05, seed: int = 0) -> dict[str, Any]:
+    """Cross-fitted C2ST between sample sets ``xa`` (n_a, d) and ``xb`` (n_b, d).
+
+    ``groups_*`` (episode per sample) keep correlated samples on one side of every split. Returns
+    ``accuracy``, ``ci95``, ``p_value`` (binomial, H0: accuracy = 0.5), the sizes used, and
+    ``top_features`` (indices whose linear weight is largest: a hint at *what* differs).
+    """
+    xa, xb = np.asarray(xa, dtype=np.float64), np.asarray(xb, dtype=np.float64)
+    if xa.ndim != 2 or xb.ndim != 2 or xa.shape[1] != xb.shape[1]:
+        raise ValueError(f"feature shapes differ: {xa.shape} vs {xb.shape}")
+    rng = np.random.default_rng(seed)
+    ga = np.zeros(len(xa), dtype=int) if groups_a is None else np.asarray(groups_a)
+    gb = np.zeros(len(xb), dtype=int) if groups_b is None else np.asarray(groups_b)
+    n = min(len(xa), len(xb))
+    if n < MIN_PER_SIDE:
+        return {"accuracy": None, "reason": f"only {n} samples on the smaller side (need {MIN_PER_SIDE})"}
+    # Balance by keeping an evenly spread subset of the larger side (keeps every episode represented).
+    ia = np.unique(np.linspace(0, len(xa) - 1, n).round().astype(int))
+    ib = np.unique(np.linspace(0, len(xb) - 1, n).round().astype(int))
+    xa, xb, ga, gb = xa[ia], xb[ib], ga[ia], gb[ib]
+    xa, xb = np.nan_to_num(xa), np.nan_to_num(xb)
+    k = int(min(folds, n // 4)) if n >= 8 else 2
+    k = max(k, 2)
+    fa, fb = _folds(ga, k, rng), _folds(gb, k, rng)
+    x = np.concatenate([xa, xb])
+    y = np.concatenate([np.zeros(len(xa)), np.ones(len(xb))])
+    fold = np.concatenate([fa, fb])
+    pred = np.full(len(y), -1.0)
+    weights = []
+    for i in range(k):
+        train, test = fold != i, fold == i
+        if not test.any() or len(np.unique(y[train])) < 2:
+            continue
+        mean = x[train].mean(axis=0)
+        std = x[train].std(axis=0)
+        std = np.where(std > 1e-9, std, 1.0)
+        w = fit_logistic(_expand(x[train], mean, std), y[train], l2)
+        weights.append(w[:-1])
+        score = np.concatenate([_expand(x[test], mean, std), np.ones((int(test.sum()), 1))], axis=1) @ w
+        pred[test] = (score > 0).astype(float)
+    tested = pred >= 0
+    n_test = int(tested.sum())
+    correct = int((pred[tested] == y[tested]).sum())
+    acc = correct / n_test if n_test else None
+    lo, hi = wilson_interval(correct, n_test)
+    d = xa.shape[1]
+    importance = np.abs(np.mean(weights, axis=0)) if weights else np.zeros(2 * d)
+    per_feature = importance[:d] + importance[d:]  # linear + spread weight of each input feature
+    return {
+        "accuracy": acc,
+        "ci95": [lo, hi],
+        "p_value": float(binomtest(correct, n_test, 0.5, alternative="greater").pvalue) if n_test else None,
+        "n_test": n_test,
+        "n_per_side": int(n),
+        "n_features": int(d),
+        "folds": int(k),
+        "split": {side: "episodes" if np.unique(g).size >= k else "time blocks" for side, g in (("a", ga), ("b", gb))},
+        "top_features": [int(i) for i in np.argsort(-per_feature)[:5]],
+    }

@@ -1,0 +1,89 @@
+"""Per-dimension distribution distances (Wasserstein-1) between the two sides' low-dimensional features."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy.stats import ks_2samp, wasserstein_distance
+
+from compare.loading import LoadedDataset, evenly_spaced
+
+MAX_VALUES = 200_000
+"""Values per side per dimension used for a distance (an even subsample beyond this; W1 is a sort)."""
+
+
+def dimension_distance(x: np.ndarray, y: np.ndarray) -> dict[str, float]:
+    """W1 in the feature's unit, W1 over the pooled std (unit free, comparable across dims), KS, moments."""
+    x = x[np.isfinite(x)]
+    y = y[np.isfinite(y)]
+    if x.size == 0 or y.size == 0:
+        return {"w1": float("nan"), "w1_norm": float("nan")}
+    x = x[evenly_spaced(x.size, MAX_VALUES)]
+    y = y[evenly_spaced(y.size, MAX_VALUES)]
+    w1 = float(wasserstein_distance(x, y))
+    pooled = float(np.concatenate([x, y]).std())
+    # A dimension constant on both sides but at different values is maximally different, not 0/0.
+    w1_norm = w1 / pooled if pooled > 1e-12 else (0.0 if w1 < 1e-12 else float("inf"))
+    return {
+        "w1": w1,
+        "w1_norm": w1_norm,
+        "ks": float(ks_2samp(x, y).statistic),
+        "mean_a": float(x.mean()),
+        "mean_b": float(y.mean()),
+        "std_a": float(x.std()),
+        "std_b": float(y.std()),
+    }
+
+
+def quantile_table(x: np.ndarray) -> dict[str, float]:
+    """The quantiles shown next to each per-dimension histogram."""
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {}
+    q = np.quantile(x, [0.01, 0.25, 0.5, 0.75, 0.99])
+    return {"p01": float(q[0]), "p25": float(q[1]), "median": float(q[2]), "p75": float(q[3]), "p99": float(q[4])}
+
+
+def feature_distances(a: LoadedDataset, b: LoadedDataset) -> dict[str, Any]:
+    """Distances for every low-dim feature both sides have with the same width, dimension by dimension.
+
+    Dimensions are paired by name when both sides name them identically (order may differ), else by
+    position. Returns ``{"features": {key: {dim_name: {...}}}, "ranking": [...]}`` with the ranking
+    sorted by the unit-free ``w1_norm`` (most different first).
+    """
+    features: dict[str, Any] = {}
+    ranking: list[dict[str, Any]] = []
+    skipped: dict[str, str] = {}
+    for key in a.lowdim:
+        if key not in b.lowdim:
+            continue
+        xa, xb = a.lowdim[key], b.lowdim[key]
+        na, nb = a.names(key), b.names(key)
+        if set(na) == set(nb) and len(set(na)) == len(na):
+            pairs = [(i, nb.index(name), name) for i, name in enumerate(na)]
+        elif xa.shape[1] == xb.shape[1]:
+            pairs = [(i, i, na[i] if na[i] == nb[i] else f"{na[i]} | {nb[i]}") for i in range(xa.shape[1])]
+        else:
+            skipped[key] = f"{xa.shape[1]} dims vs {xb.shape[1]}"
+            continue
+        per_dim = {}
+        for ia, ib, name in pairs:
+            dist = dimension_distance(xa[:, ia], xb[:, ib])
+            dist["quantiles_a"] = quantile_table(xa[:, ia])
+            dist["quantiles_b"] = quantile_table(xb[:, ib])
+            per_dim[name] = dist
+            ranking.append({"feature": key, "dim": name, "w1": dist["w1"], "w1_norm": dist["w1_norm"]})
+        features[key] = per_dim
+    ranking.sort(key=_rank_key)
+    return {"features": features, "ranking": ranking, "skipped": skipped}
+
+
+def _rank_key(row: dict[str, Any]) -> tuple[int, float]:
+    """Most different first: infinite (constant, different values), then by ``w1_norm``, NaN (no data) last."""
+    v = row["w1_norm"]
+    if np.isnan(v):
+        return 2, 0.0
+    if np.isinf(v):
+        return 0, 0.0
+    return 1, -v

@@ -1,0 +1,233 @@
+"""Compare a converted LeRobot dataset (or in-memory VisualEpisodes) with a dataset folder's ``ground_truth/``.
+
+Ground truth (written by ``python -m sample``): ``ground_truth/episode_<k>.npz`` per recorded episode
+with ``joints`` (N, 8 * arms), ``robot_rgb`` (N, H, W, 3), ``robot_depth_mm`` (N, H, W),
+``robot_mask`` and ``human_mask`` (N, H, W) at every recorded colour frame.
+
+Matching: converted episode ``i`` is the ``i``-th ground-truth episode that has frames (filtering
+may drop episodes; then they are matched by joints instead). Within an episode, converted frames are
+a subsequence of the recorded ones (drops, fps resampling, keyframes), so they are aligned to the
+ground-truth frames by a monotone dynamic-programming match on ``observation.joints``.
+
+The dataset does not store the robot silhouette, so it is recovered: the robot is rendered from
+``observation.joints`` with the dataset's own calibration (``meta/airexo.json``), and a rendered pixel
+counts as visible where the adapted depth equals the robot's depth (the depth adaptor writes the
+robot's depth exactly where it won the z-test, and the depth stream is lossless).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fidelity.metrics import FidelityAccumulator
+from schemas.episode import VisualEpisode
+from schemas.errors import InputError
+
+DECODE_CHUNK = 64
+"""Frames decoded at a time (bounded memory on long episodes)."""
+ROBOT_DEPTH_TOL_MM = 2
+"""Adapted depth within this of the rendered robot depth: the pixel shows the robot."""
+
+
+def ground_truth_files(dataset_dir: Path) -> list[Path]:
+    """``ground_truth/episode_<k>.npz`` in episode order; InputError if there are none."""
+    gt_dir = Path(dataset_dir) / "ground_truth"
+    files = sorted(gt_dir.glob("episode_*.npz"), key=lambda p: int(p.stem.split("_")[-1]))
+    if not files:
+        raise InputError("no ground_truth/episode_<k>.npz files (only the sample and similar datasets have them)",
+                         file=gt_dir)
+    return files
+
+
+def align_monotone(query: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Strictly increasing indices into ``reference`` (M, D) for each row of ``query`` (N, D), N <= M.
+
+    Minimises the summed Euclidean distance (dynamic programming with a running prefix minimum,
+    O(N * M)). Equal lengths give the identity.
+    """
+    n, m = len(query), len(reference)
+    if n > m:
+        raise ValueError(f"cannot align {n} frames into {m}")
+    if n == m:
+        return np.arange(n)
+    cost = np.linalg.norm(query[:, None, :] - reference[None, :, :], axis=2)
+    best = np.full((n, m), np.inf)
+    arg = np.zeros((n, m), dtype=np.int64)
+    best[0] = cost[0]
+    for i in range(1, n):
+        # prefix minimum of the previous row, shifted by one: predecessor j' < j
+        prev = best[i - 1]
+        pm = np.minimum.accumulate(prev)
+        pa = np.maximum.accumulate(np.where(prev <= pm, np.arange(m), 0))  # where the prefix minimum sits
+        best[i, 1:] = cost[i, 1:] + pm[:-1]
+        arg[i, 1:] = pa[:-1]
+    idx = np.zeros(n, dtype=np.int64)
+    idx[-1] = int(np.argmin(best[-1]))
+    for i in range(n - 1, 0, -1):
+        idx[i - 1] = arg[i, idx[i]]
+    return idx
+
+
+def evaluate_visual(visual: VisualEpisode, gt: dict[str, np.ndarray], frames: np.ndarray | None = None,
+                    acc: FidelityAccumulator | None = None) -> FidelityAccumulator:
+    """Accumulate metrics of an in-memory :class:`VisualEpisode` against one ground-truth episode.
+
+    ``frames``: the ground-truth frame index of each visual frame (default: the same index).
+    """
+    acc = acc or FidelityAccumulator()
+    idx = np.arange(len(visual.rgb)) if frames is None else np.asarray(frames)
+    for i, k in enumerate(idx):
+        acc.add(visual.rgb[i], gt["robot_rgb"][k], gt["human_mask"][k],
+                None if visual.robot_mask is None else visual.robot_mask[i], gt["robot_mask"][k],
+                visual.depth_mm[i], gt["robot_depth_mm"][k])
+    return acc
+
+
+@dataclass
+class ConvertedEpisode:
+    """One episode of a converted dataset: its joints and a way to decode its frames in chunks."""
+
+    index: int
+    joints: np.ndarray  # (N, 8 * arms)
+    timestamps: np.ndarray  # (N,) seconds within the episode
+    _ds: Any
+
+    def frames(self) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+        """Yield (frame index, rgb (H, W, 3) uint8, depth (H, W) uint16 mm) in order."""
+        from lerobot.configs.video import DepthEncoderConfig
+        from lerobot.datasets.depth_utils import dequantize_depth
+        from lerobot.datasets.video_utils import decode_video_frames
+
+        from schemas.features import KEY_DEPTH, KEY_RGB
+
+        meta = self._ds.meta
+        ep = meta.episodes[self.index]
+        depth_cfg = DepthEncoderConfig.from_video_info(meta.features[KEY_DEPTH].get("info"))
+        tol = 0.5 / float(meta.fps)
+        for start in range(0, len(self.timestamps), DECODE_CHUNK):
+            ts = [float(t) for t in self.timestamps[start:start + DECODE_CHUNK]]
+            out = {}
+            for key in (KEY_RGB, KEY_DEPTH):
+                shift = float(ep[f"videos/{key}/from_timestamp"])
+                path = Path(meta.root) / meta.get_video_file_path(self.index, key)
+                dec = decode_video_frames(path, [shift + t for t in ts], tol, "pyav", return_uint8=True,
+                                          is_depth=key == KEY_DEPTH)
+                if key == KEY_DEPTH:
+                    dec = dequantize_depth(dec.numpy(), depth_min=depth_cfg.depth_min, depth_max=depth_cfg.depth_max,
+                                           shift=depth_cfg.shift, use_log=depth_cfg.use_log, output_unit="mm")
+                out[key] = np.asarray(dec)
+            rgb = out[KEY_RGB]
+            if rgb.shape[1] == 3:  # (T, C, H, W) -> (T, H, W, C)
+                rgb = rgb.transpose(0, 2, 3, 1)
+            depth = out[KEY_DEPTH].reshape(len(ts), *rgb.shape[1:3])
+            for j in range(len(ts)):
+                yield start + j, np.ascontiguousarray(rgb[j], dtype=np.uint8), depth[j].astype(np.uint16)
+
+
+def open_converted(root: Path) -> tuple[Any, list[ConvertedEpisode], dict[str, Any]]:
+    """The LeRobot dataset at ``root``, its episodes, and its ``meta/airexo.json``."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from schemas.features import KEY_JOINTS
+
+    root = Path(root)
+    if not (root / "meta" / "info.json").is_file():
+        raise InputError("not a LeRobot dataset (no meta/info.json)", file=root)
+    ds = LeRobotDataset("local/converted", root=root)
+    airexo_path = root / "meta" / "airexo.json"
+    airexo = json.loads(airexo_path.read_text()) if airexo_path.is_file() else {}
+    table = ds.hf_dataset.with_format("numpy")
+    ep_col = np.asarray(table["episode_index"])
+    joints = np.asarray(table[KEY_JOINTS])
+    ts = np.asarray(table["timestamp"])
+    frame_idx = np.asarray(table["frame_index"])
+    episodes = []
+    for e in np.unique(ep_col):
+        sel = np.flatnonzero(ep_col == e)
+        sel = sel[np.argsort(frame_idx[sel])]
+        episodes.append(ConvertedEpisode(int(e), joints[sel], ts[sel], ds))
+    return ds, episodes, airexo
+
+
+class RobotSilhouette:
+    """Renders the robot of a converted dataset from its joints (for the IoU), one renderer for all frames."""
+
+    def __init__(self, dataset_dir: Path, airexo: dict[str, Any]) -> None:
+        from kinematics.chain import ArmKinematics
+        from kinematics.descriptions import resolve_urdf
+        from render.renderer import Renderer
+        from schemas.calibration import CameraIntrinsics
+        from schemas.config import load_dataset_config
+
+        cfg = load_dataset_config(Path(dataset_dir) / "dataset.yaml")
+        cam = airexo["camera"]
+        intr = CameraIntrinsics(width=int(cam["width"]), height=int(cam["height"]), K=np.asarray(cam["K"]),
+                                D=np.asarray(cam.get("D", np.zeros(5))))
+        urdf = resolve_urdf(cfg.robot_urdf)
+        self.renderer = Renderer(intr)
+        self.arms = cfg.arm_names
+        self.parts = {a: self.renderer.add_urdf(urdf) for a in self.arms}
+        self.kin = {a: ArmKinematics(urdf, list(cfg.arms[a].joints)) for a in self.arms}
+        self.T = {a: np.asarray(airexo["arms"][a]["T_camera_base"], dtype=np.float64) for a in self.arms}
+
+    def depth_m(self, joints_row: np.ndarray) -> np.ndarray:
+        """Rendered robot depth (H, W) m for one ``observation.joints`` row (7 joints + gripper per arm)."""
+        from render.renderer import part_poses_from_links
+
+        poses: dict[int, np.ndarray] = {}
+        for k, arm in enumerate(self.arms):
+            q = joints_row[8 * k:8 * k + 7][None].astype(np.float64)
+            g = joints_row[8 * k + 7:8 * k + 8].astype(np.float64)
+            links = self.kin[arm].link_poses(q, g)
+            poses.update(part_poses_from_links(self.parts[arm], self.T[arm], links, frame=0, strict=False))
+        return self.renderer.render(poses, shade=False).depth_m
+
+
+def visible_robot(
+    robot_depth_m: np.ndarray, adapted_depth_mm: np.ndarray, tol_mm: int = ROBOT_DEPTH_TOL_MM
+) -> np.ndarray:
+    """Rendered robot pixels whose adapted depth is the robot's own depth (it won the z-test there)."""
+    r = np.round(robot_depth_m * 1000.0).astype(np.int32)
+    return (r > 0) & (np.abs(adapted_depth_mm.astype(np.int32) - r) <= tol_mm)
+
+
+def evaluate_dataset(dataset_dir: Path, converted_root: Path, max_episodes: int | None = None
+                     ) -> dict[str, Any]:
+    """Metrics of ``converted_root`` against ``dataset_dir/ground_truth``: overall and per episode."""
+    gt_files = ground_truth_files(dataset_dir)
+    _ds, episodes, airexo = open_converted(converted_root)
+    silhouette = RobotSilhouette(dataset_dir, airexo) if airexo.get("arms") else None
+    total = FidelityAccumulator()
+    per_episode = []
+    gts = [dict(np.load(f)) for f in gt_files] if len(gt_files) != len(episodes) else None
+    for n, ep in enumerate(episodes[:max_episodes]):
+        if gts is None:
+            gt = dict(np.load(gt_files[n]))
+        else:  # episodes were filtered out: pick the ground truth whose joints match best
+            gt = min(gts, key=lambda g: _joint_distance(ep.joints, g["joints"]))
+        frames = align_monotone(ep.joints.astype(np.float64), gt["joints"].astype(np.float64))
+        acc = FidelityAccumulator()
+        for i, rgb, depth in ep.frames():
+            k = frames[i]
+            robot = None
+            if silhouette is not None:
+                robot = visible_robot(silhouette.depth_m(ep.joints[i]), depth)
+            for a in (acc, total):
+                a.add(rgb, gt["robot_rgb"][k], gt["human_mask"][k], robot, gt["robot_mask"][k], depth,
+                      gt["robot_depth_mm"][k])
+        per_episode.append({"episode_index": ep.index, **acc.summary()})
+    return {**total.summary(), "episodes": per_episode}
+
+
+def _joint_distance(a: np.ndarray, b: np.ndarray) -> float:
+    if len(a) > len(b):
+        return math.inf
+    idx = align_monotone(a.astype(np.float64), b.astype(np.float64))
+    return float(np.linalg.norm(a - b[idx], axis=1).mean())

@@ -1,0 +1,135 @@
+"""Command line: ``python -m pipeline adapt | push | bench``.
+
+Bad input (``schemas.errors.InputError``) is one line on stderr and exit code 2; ``--debug``
+shows the traceback instead. Anything else is a bug and keeps its traceback (exit code 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from schemas.errors import InputError
+
+EXIT_INPUT_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+
+def _stage_list(values: Sequence[str] | None) -> tuple[str, ...]:
+    """``--stages a b`` and ``--stages a,b`` alike."""
+    out: list[str] = []
+    for v in values or ():
+        out += [s.strip() for s in v.split(",") if s.strip()]
+    return tuple(out)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m pipeline",
+        description="Turn AirExo-2 exoskeleton recordings (MCAP) into a LeRobot v3 dataset.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{adapt,push,bench}")
+
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", help="full tracebacks and debug logging")
+
+    a = sub.add_parser("adapt", parents=[common], help="convert a dataset folder into a LeRobot dataset",
+                       description="Convert DATASET (dataset.yaml, calibration.yaml, recordings/*.mcap) into "
+                                   "the LeRobot dataset OUT. Stage outputs are cached, so a rerun only "
+                                   "recomputes what changed.")
+    a.add_argument("dataset", type=Path, metavar="DATASET", help="the dataset folder (inputs are never modified)")
+    a.add_argument("out", type=Path, metavar="OUT", help="the LeRobot dataset to write (a new directory)")
+    a.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="worker processes of a local dask cluster (default: one per core; 0: synchronous, "
+                        "in this process, for debugging)")
+    a.add_argument("--scheduler", metavar="ADDR",
+                   help="use a running dask.distributed scheduler (e.g. tcp://host:8786); workers must see "
+                        "DATASET and the cache dir at the same paths")
+    a.add_argument("--overwrite", action="store_true", help="replace OUT if it exists (only once the new one is done)")
+    a.add_argument("--stages", action="extend", nargs="+", metavar="STAGE",
+                   help="recompute these stages and everything downstream, ignoring the cache "
+                        "(scan, ingest, encoder_to_pose, visual, filter)")
+    a.add_argument("--from-stage", metavar="STAGE", help="recompute from STAGE on (same as --stages STAGE)")
+    a.add_argument("--salvage", action="store_true", help="convert what precedes damage in truncated/corrupt files")
+    a.add_argument("--repo-id", metavar="ID", help="the dataset's repo id (default: local/<OUT name>)")
+    a.add_argument("--cache-dir", type=Path, metavar="DIR",
+                   help="stage cache (default: .airexo-cache next to OUT)")
+    a.add_argument("--no-cache", action="store_true", help="keep stage outputs only for this run")
+    a.add_argument("--visual", choices=("passthrough", "adapt"), default="passthrough",
+                   help="visual stage: passthrough (recorded frames, default) or adapt (stages.visual: "
+                        "human removed, robot rendered)")
+    a.add_argument("--quiet", action="store_true", help="no progress lines, no summary")
+
+    p = sub.add_parser("push", parents=[common], help="upload a converted dataset to the Hugging Face Hub",
+                       description="Upload DATASET_DIR with LeRobot's push_to_hub (needs a Hub token: "
+                                   "`huggingface-cli login` or HF_TOKEN).")
+    p.add_argument("dataset_dir", type=Path, metavar="DATASET_DIR")
+    p.add_argument("repo", metavar="REPO", help="the Hub dataset repo, user/name")
+    p.add_argument("--private", action="store_true", help="create the repo as private")
+    p.add_argument("--branch", help="push to this branch")
+
+    b = sub.add_parser("bench", parents=[common], help="time the pipeline on a dataset folder",
+                       description="One full run and one decode + write floor run on DATASET, in temporary "
+                                   "directories, with a cold cache; reports frames/s per stage, end to end and "
+                                   "for the floor, and peak RSS (this process and its children).")
+    b.add_argument("dataset", type=Path, metavar="DATASET")
+    b.add_argument("--workers", type=int, default=None, metavar="N", help="as for adapt (default: one per core)")
+    b.add_argument("--json", type=Path, default=Path("outputs") / "bench.json", metavar="PATH",
+                   help="where to write the results (default: outputs/bench.json)")
+    b.add_argument("--visual", choices=("passthrough", "adapt"), default="passthrough")
+    b.add_argument("--salvage", action="store_true")
+    return parser
+
+
+def _adapt(args: argparse.Namespace) -> int:
+    from pipeline.run import AdaptOptions, adapt
+
+    opts = AdaptOptions(
+        workers=args.workers, scheduler=args.scheduler, overwrite=args.overwrite, salvage=args.salvage,
+        repo_id=args.repo_id, stages=_stage_list(args.stages), from_stage=args.from_stage,
+        cache_dir=args.cache_dir, use_cache=not args.no_cache, visual=args.visual, quiet=args.quiet,
+    )
+    if args.workers is not None and args.workers < 0:
+        raise InputError(f"expected 0 or more, got {args.workers}", key="--workers")
+    adapt(args.dataset, args.out, opts)
+    return 0
+
+
+def _push(args: argparse.Namespace) -> int:
+    from pipeline.hub import push
+
+    files = push(args.dataset_dir, args.repo, private=args.private, branch=args.branch)
+    print(f"pushed {len(files)} files to https://huggingface.co/datasets/{args.repo}", file=sys.stderr)
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from pipeline.bench import bench
+
+    result = bench(args.dataset, workers=args.workers, json_path=args.json, visual=args.visual,
+                   salvage=args.salvage)
+    print(result.text(), file=sys.stderr)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    handler = {"adapt": _adapt, "push": _push, "bench": _bench}[args.command]
+    try:
+        return handler(args)
+    except InputError as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        print("interrupted; nothing was written", file=sys.stderr)
+        return EXIT_INTERRUPTED

@@ -1,0 +1,29 @@
+"""``python -m sample --out DIR [--seed 0] [--episodes 3] [--short] [--mode recorded|teleop]``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from sample.generate import generate_sample
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sample",
+                                     description="Write the synthetic AirExo-2 sample session and its ground truth.")
+    parser.add_argument("--out", required=True, help="dataset folder to write (created; sample files replaced)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
+    parser.add_argument("--episodes", type=int, default=None, help="number of episodes (default 3, 2 with --short)")
+    parser.add_argument("--short", action="store_true", help="~3 s pick-and-lift episodes (for tests)")
+    parser.add_argument("--mode", choices=("recorded", "teleop"), default="recorded",
+                        help="recorded: exoskeleton MCAP session (default); teleop: robot-domain LeRobot dataset")
+    args = parser.parse_args(argv)
+    summary = generate_sample(args.out, seed=args.seed, n_episodes=args.episodes, short=args.short, mode=args.mode)
+    for ep in summary.episodes:
+        print(f"episode {ep['index']}: {ep['source']}, {ep['frames']} frames, {ep['duration_s']} s, task {ep['task']!r}")
+    print(f"wrote {summary.out_dir} in {summary.seconds:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

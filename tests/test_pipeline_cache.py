@@ -1,0 +1,95 @@
+"""The stage cache: dataclass round trip (arrays as read-only memmaps), atomic entries, links, file hashes."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.cache import StageCache, digest, sha256_file
+from pipeline.fakes import fake_ingested, fake_spans
+from schemas.episode import FilterVerdict, VisualEpisode
+
+
+def test_ingested_episode_round_trip(tmp_path: Path) -> None:
+    cache = StageCache(tmp_path / "c")
+    ep = fake_ingested(5, arms=("left", "right"))
+    cache.save("ingest", "k1", ep, {"frames": 5})
+    back = cache.load("ingest", "k1")
+    assert type(back) is type(ep) and back.label == ep.label and back.drops == ep.drops
+    assert isinstance(back.rgb, np.memmap) and not back.rgb.flags.writeable
+    np.testing.assert_array_equal(back.rgb, ep.rgb)
+    np.testing.assert_array_equal(back.depth_mm, ep.depth_mm)
+    assert back.depth_mm.dtype == np.uint16
+    np.testing.assert_array_equal(back.joints_rad["right"], ep.joints_rad["right"])
+    np.testing.assert_array_equal(back.intrinsics.K, ep.intrinsics.K)
+    assert back.encoder_stats == {"frozen_joints": 0, "nan_readings": 0}
+    assert cache.summary("ingest", "k1") == {"frames": 5}
+
+
+def test_spans_paths_tuples_none_and_empty_arrays(tmp_path: Path) -> None:
+    cache = StageCache(tmp_path / "c")
+    spans = fake_spans(tmp_path / "a.mcap", 2)
+    cache.save("scan", "s", spans)
+    assert cache.load("scan", "s") == spans
+    value = {"t": (1, "x"), "none": None, "empty": np.zeros((0, 3), np.float32),
+             "v": VisualEpisode(rgb=np.zeros((1, 2, 2, 3), np.uint8), depth_mm=np.zeros((1, 2, 2), np.uint16))}
+    cache.save("misc", "m", value)
+    back = cache.load("misc", "m")
+    assert back["t"] == (1, "x") and back["none"] is None and back["empty"].shape == (0, 3)
+    assert back["v"].human_mask is None
+
+
+def test_missing_key_and_has(tmp_path: Path) -> None:
+    cache = StageCache(tmp_path / "c")
+    assert not cache.has("ingest", "nope")
+    with pytest.raises(KeyError):
+        cache.load("ingest", "nope")
+
+
+def test_unchanged_memmap_is_linked_not_copied(tmp_path: Path) -> None:
+    cache = StageCache(tmp_path / "c")
+    cache.save("ingest", "a", fake_ingested(4))
+    ep = cache.load("ingest", "a")
+    cache.save("visual", "b", VisualEpisode(rgb=ep.rgb, depth_mm=ep.depth_mm[::-1].copy()))
+    files = sorted(cache.entry_dir("visual", "b").glob("*.npy"))
+    assert os.stat(files[0]).st_nlink == 2  # rgb: the same inode as ingest's
+    assert os.stat(files[1]).st_nlink == 1  # depth: a new array, written
+    np.testing.assert_array_equal(cache.load("visual", "b").rgb, ep.rgb)
+
+
+def test_resave_replaces_entry_and_leaves_no_temp(tmp_path: Path) -> None:
+    cache = StageCache(tmp_path / "c")
+    v1 = FilterVerdict(keep=True, reasons=[], frame_keep=np.ones(3, bool))
+    v2 = FilterVerdict(keep=False, reasons=["too short"], frame_keep=np.zeros(3, bool))
+    cache.save("filter", "k", v1)
+    cache.save("filter", "k", v2)
+    assert cache.load("filter", "k").reasons == ["too short"]
+    leftovers = [p.name for p in cache.entry_dir("filter", "k").parent.iterdir()]
+    assert leftovers == ["k"]
+
+
+def test_failed_save_leaves_nothing(tmp_path: Path) -> None:
+    cache = StageCache(tmp_path / "c")
+    with pytest.raises(TypeError):
+        cache.save("x", "k", {"bad": object()})
+    assert not cache.has("x", "k")
+    assert list(cache.entry_dir("x", "k").parent.iterdir()) == []
+
+
+def test_digest_is_canonical() -> None:
+    assert digest({"a": 1, "b": [1, 2]}) == digest({"b": [1, 2], "a": 1})
+    assert digest({"a": np.float64(1.5)}) == digest({"a": 1.5})
+    assert digest({"a": 1}) != digest({"a": 2})
+
+
+def test_file_hash_memo_follows_changes(tmp_path: Path) -> None:
+    cache = StageCache(tmp_path / "c")
+    f = tmp_path / "in.bin"
+    f.write_bytes(b"one")
+    assert cache.file_sha256(f) == sha256_file(f)
+    first = cache.file_sha256(f)
+    f.write_bytes(b"two!")  # new size: the memo must not be trusted
+    assert cache.file_sha256(f) == sha256_file(f) != first
