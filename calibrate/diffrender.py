@@ -113,27 +113,36 @@ def soft_silhouette(uv: torch.Tensor, point_frame: torch.Tensor, query_frame: to
     """Soft coverage ``1 - exp(-sum_k a exp(-d_k^2 / 2 sigma^2))`` of Gaussian splats at query pixels.
 
     ``uv`` (P, 2) projected points (differentiable), ``point_frame`` (P,) their frame index;
-    ``query_frame``/``query_pixel`` (Q,) the frame and flat pixel index (row * W + col) asked for.
-    Each splat is evaluated on a (2r+1)^2 window, r = ceil(2.5 sigma) (beyond that its weight is
-    under 4 %), accumulated by scatter-add into per-frame images and read at the queries.
+    ``query_frame``/``query_pixel`` (Q,) the frame and flat pixel index (row * W + col) asked for
+    (distinct pairs). Each splat reaches a (2r+1)^2 window, r = ceil(2.5 sigma) (beyond that its
+    weight is under 4 %). Only (point, pixel) pairs that land on a query pixel are differentiated:
+    the pairs are found with integer arithmetic first, which keeps the autograd graph to the
+    pixels that matter (a thin band along the silhouette once the fit is close).
     """
     H, W = shape
     radius = int(np.ceil(2.5 * sigma_px))
     offs = torch.arange(-radius, radius + 1, dtype=torch.long)
     dv, du = torch.meshgrid(offs, offs, indexing="ij")
     du, dv = du.reshape(1, -1), dv.reshape(1, -1)
-    base = torch.round(uv.detach()).long()
-    cu = base[:, :1] + du  # (P, K) pixel columns
-    cv = base[:, 1:] + dv
-    inside = (cu >= 0) & (cu < W) & (cv >= 0) & (cv < H)
-    d2 = (cu.to(uv.dtype) - uv[:, :1]) ** 2 + (cv.to(uv.dtype) - uv[:, 1:]) ** 2
-    w = amplitude * torch.exp(-d2 / (2.0 * sigma_px**2))
-    flat = (point_frame.reshape(-1, 1) * (H * W) + cv * W + cu)[inside]
     n_frames = int(max(int(point_frame.max()) if point_frame.numel() else 0,
                        int(query_frame.max()) if query_frame.numel() else 0)) + 1
-    tau = torch.zeros(n_frames * H * W, dtype=uv.dtype)
-    tau = tau.index_add(0, flat, w[inside])
-    return 1.0 - torch.exp(-tau[query_frame * (H * W) + query_pixel])
+    # Query slot of every image pixel (-1 elsewhere), to test window pixels with one lookup.
+    slot_of_pixel = torch.full((n_frames * H * W,), -1, dtype=torch.long)
+    slot_of_pixel[query_frame * (H * W) + query_pixel] = torch.arange(query_pixel.numel())
+    with torch.no_grad():
+        base = torch.round(uv).long()
+        cu = base[:, :1] + du  # (P, K) window pixel columns
+        cv = base[:, 1:] + dv
+        inside = (cu >= 0) & (cu < W) & (cv >= 0) & (cv < H)
+        flat = point_frame.reshape(-1, 1) * (H * W) + cv.clamp(0, H - 1) * W + cu.clamp(0, W - 1)
+        q = torch.where(inside, slot_of_pixel[flat], -1)
+        p_idx, k_idx = torch.nonzero(q >= 0, as_tuple=True)
+        q_idx = q[p_idx, k_idx]
+        target = torch.stack([cu[p_idx, k_idx], cv[p_idx, k_idx]], dim=-1).to(uv.dtype)
+    d2 = ((uv[p_idx] - target) ** 2).sum(-1)
+    w = amplitude * torch.exp(-d2 / (2.0 * sigma_px**2))
+    tau = torch.zeros(query_pixel.numel(), dtype=uv.dtype).index_add(0, q_idx, w)
+    return 1.0 - torch.exp(-tau)
 
 
 @dataclass(frozen=True)

@@ -82,8 +82,8 @@ class Level:
 
 
 DEFAULT_LEVELS: tuple[Level, ...] = (
-    Level(0.25, 90, 2e-3, 2e-3, 2e-3, sigma_px=1.0, point_stride=4),
-    Level(0.5, 70, 6e-4, 6e-4, 6e-4, sigma_px=1.0, point_stride=2),
+    Level(0.25, 90, 2e-3, 2e-3, 2e-3, sigma_px=1.0, point_stride=16),
+    Level(0.5, 70, 6e-4, 6e-4, 6e-4, sigma_px=1.0, point_stride=4),
     Level(1.0, 50, 2e-4, 2e-4, 2e-4, sigma_px=1.0, point_stride=1),
 )
 
@@ -182,8 +182,12 @@ class _LevelObs:
     n_norm: float  # observed exoskeleton pixels (the normaliser)
 
 
-def _downsample_depth(depth: np.ndarray, k: int, max_spread_m: float = 0.005) -> np.ndarray:
-    """Block mean over k x k blocks where all readings exist and agree (planar patches stay unbiased)."""
+def _downsample_depth(depth: np.ndarray, k: int, max_spread_m: float = 0.02) -> np.ndarray:
+    """Block mean over k x k blocks where all readings exist and lie within ``max_spread_m``.
+
+    The mean of a planar patch is the depth at the block centre, which is where the low-resolution
+    pixel's ray goes; blocks straddling a depth edge (spread beyond sensor noise) are dropped.
+    """
     H, W = depth.shape
     blocks = depth[: H // k * k, : W // k * k].reshape(H // k, k, W // k, k).transpose(0, 2, 1, 3).reshape(
         H // k, W // k, k * k)

@@ -15,8 +15,12 @@ Choices, and why:
   model that did not see its fold (cross-fitting: all samples count towards the test).
 * **Balanced classes**: the larger side is subsampled to the smaller one's size, so chance is
   exactly 0.5.
-* **Interval**: Wilson score interval on the held-out accuracy. It treats predictions as
-  independent; frames of an episode are not, so read it as a lower bound on the uncertainty.
+* **Interval**: Wilson score interval on the held-out accuracy, computed with the *effective*
+  sample size ``n / deff``. Frames of one episode are not independent trials (a classifier that
+  gets one frame of an episode wrong tends to get its neighbours wrong too), so the design effect
+  ``deff = 1 + (m - 1) * ICC`` (Kish; ``m`` frames per episode, ``ICC`` the intra-episode
+  correlation of correctness, one-way ANOVA estimate) widens the interval to what the number of
+  episodes supports. The naive frame-level Wilson interval is reported too (``ci95_frames``).
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ MIN_PER_SIDE = 8
 """Fewer samples per side than this and no test is run (the interval would be meaningless)."""
 
 
-def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+def wilson_interval(successes: float, n: float, z: float = 1.959963984540054) -> tuple[float, float]:
     """Wilson score interval (95 % by default) for a binomial proportion."""
     if n <= 0:
         return 0.0, 1.0
@@ -41,6 +45,22 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def design_effect(correct: np.ndarray, clusters: np.ndarray) -> tuple[float, float]:
+    """``(deff, icc)`` of 0/1 outcomes grouped in clusters (one-way ANOVA ICC, clipped to [0, 1])."""
+    uniq, inv, sizes = np.unique(clusters, return_inverse=True, return_counts=True)
+    n, k = correct.size, uniq.size
+    if k < 2 or n <= k:
+        return (float(n) if k == 1 else 1.0), (1.0 if k == 1 else 0.0)
+    means = np.bincount(inv, weights=correct) / sizes
+    grand = correct.mean()
+    msb = float((sizes * (means - grand) ** 2).sum() / (k - 1))
+    msw = float(((correct - means[inv]) ** 2).sum() / (n - k))
+    m0 = (n - (sizes**2).sum() / n) / (k - 1)
+    denom = msb + (m0 - 1) * msw
+    icc = float(np.clip((msb - msw) / denom, 0.0, 1.0)) if denom > 0 else 0.0
+    return 1.0 + (m0 - 1) * icc, icc
 
 
 def _expand(x: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
@@ -104,8 +124,9 @@ def c2st(xa: np.ndarray, xb: np.ndarray, groups_a: np.ndarray | None = None, gro
     ib = np.unique(np.linspace(0, len(xb) - 1, n).round().astype(int))
     xa, xb, ga, gb = xa[ia], xb[ib], ga[ia], gb[ib]
     xa, xb = np.nan_to_num(xa), np.nan_to_num(xb)
-    k = int(min(folds, n // 4)) if n >= 8 else 2
-    k = max(k, 2)
+    # Whole episodes per fold when each side has at least 3 (then k <= episodes), else time blocks.
+    n_groups = min(np.unique(ga).size, np.unique(gb).size)
+    k = max(2, min(folds, n // 4, n_groups if n_groups >= 3 else folds))
     fa, fb = _folds(ga, k, rng), _folds(gb, k, rng)
     x = np.concatenate([xa, xb])
     y = np.concatenate([np.zeros(len(xa)), np.ones(len(xb))])
@@ -127,14 +148,24 @@ def c2st(xa: np.ndarray, xb: np.ndarray, groups_a: np.ndarray | None = None, gro
     n_test = int(tested.sum())
     correct = int((pred[tested] == y[tested]).sum())
     acc = correct / n_test if n_test else None
-    lo, hi = wilson_interval(correct, n_test)
+    hits = (pred[tested] == y[tested]).astype(float)
+    clusters = np.concatenate([np.char.add("a", ga.astype(str)), np.char.add("b", gb.astype(str))])[tested]
+    deff, icc = design_effect(hits, clusters)
+    n_eff = max(n_test / max(deff, 1.0), 1.0)
+    lo, hi = wilson_interval(correct * n_eff / n_test, n_eff) if n_test else (0.0, 1.0)
+    lo_f, hi_f = wilson_interval(correct, n_test)
     d = xa.shape[1]
     importance = np.abs(np.mean(weights, axis=0)) if weights else np.zeros(2 * d)
     per_feature = importance[:d] + importance[d:]  # linear + spread weight of each input feature
     return {
         "accuracy": acc,
         "ci95": [lo, hi],
-        "p_value": float(binomtest(correct, n_test, 0.5, alternative="greater").pvalue) if n_test else None,
+        "ci95_frames": [lo_f, hi_f],
+        "n_effective": float(n_eff),
+        "icc": icc,
+        # One-sided (only "better than chance" means a gap), on the effective number of trials.
+        "p_value": float(binomtest(int(round(correct * n_eff / n_test)), int(round(n_eff)), 0.5,
+                                   alternative="greater").pvalue) if n_test else None,
         "n_test": n_test,
         "n_per_side": int(n),
         "n_features": int(d),

@@ -15,6 +15,7 @@ from schemas.errors import InputError
 ROWS = (
     ("psnr_db", "PSNR, whole image", "dB", "{:.2f}"),
     ("psnr_region_db", "PSNR, human/exo region", "dB", "{:.2f}"),
+    ("psnr_robot_db", "PSNR, true robot pixels", "dB", "{:.2f}"),
     ("ssim", "SSIM, whole image", "", "{:.4f}"),
     ("ssim_region", "SSIM, human/exo region", "", "{:.4f}"),
     ("robot_iou", "robot silhouette IoU", "", "{:.4f}"),

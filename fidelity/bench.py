@@ -71,11 +71,10 @@ def run(dataset_dir: Path, out_dir: Path, episodes: int | None, visual_cfg: Any)
         qa.close()
         t_qa = time.perf_counter() - t0
         wall += t_vis
-        for name, s in ep_prof.seconds.items():
-            profile.seconds[name] = profile.seconds.get(name, 0.0) + s
-        profile.frames += ep_prof.frames
+        profile.merge(ep_prof)
         row: dict[str, Any] = {"label": ep.label, "frames": ep.n_frames, "ingest_s": t_ingest, "visual_s": t_vis,
                                "qa_s": t_qa, "visual_fps": ep.n_frames / t_vis, "ms_per_frame": ep_prof.ms_per_frame(),
+                               "cpu_ms_per_frame": ep_prof.ms_per_frame(cpu=True),
                                "qa": [str(p) for p in (qa.video_path, qa.sheet_path)]}
         if k < len(gt_files):
             gt = dict(np.load(gt_files[k]))
@@ -88,6 +87,7 @@ def run(dataset_dir: Path, out_dir: Path, episodes: int | None, visual_cfg: Any)
         per_episode.append(row)
     report = {"dataset": str(dataset_dir), "reference_s": t_ref, "frames": profile.frames,
               "visual_fps": profile.frames / wall if wall else None, "ms_per_frame": profile.ms_per_frame(),
+              "cpu_ms_per_frame": profile.ms_per_frame(cpu=True),
               "visual_config": dataclasses.asdict(visual_cfg), "episodes": per_episode}
     if gt_files:
         report["fidelity"] = total.summary()
@@ -107,8 +107,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     cfg = VisualConfig(segmenter=args.segmenter, refine=args.refine, depth_fill=args.depth_fill)
     report = run(args.dataset_dir, args.out, args.episodes, cfg)
-    ms = report["ms_per_frame"]
-    print("per-stage ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in ms.items()))
+    ms, cpu = report["ms_per_frame"], report["cpu_ms_per_frame"]
+    print("per-stage wall ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in ms.items()))
+    print("per-stage CPU ms/frame:  " + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items()))
+    print("per-stage frames/s per core: " + ", ".join(f"{k} {1000.0 / v:.0f}" for k, v in cpu.items() if v > 0))
     print(f"visual chain: {report['visual_fps']:.1f} frames/s over {report['frames']} frames")
     if "fidelity" in report:
         print(format_table({**report["fidelity"], "episodes": report["episodes"]}))

@@ -102,6 +102,7 @@ class FidelityAccumulator:
 
     psnr_whole: list[float] = field(default_factory=list)
     psnr_region: list[float] = field(default_factory=list)
+    psnr_robot: list[float] = field(default_factory=list)
     ssim_whole: list[float] = field(default_factory=list)
     ssim_region: list[float] = field(default_factory=list)
     inter: int = 0
@@ -132,6 +133,8 @@ class FidelityAccumulator:
         if region.any():
             self.psnr_region.append(psnr(rgb, true_rgb, region))
             self.ssim_region.append(float(s_map[region].mean()))
+        if true_robot_mask.any():
+            self.psnr_robot.append(psnr(rgb, true_rgb, true_robot_mask))
         if robot_mask is not None:
             self.inter += int(np.count_nonzero(robot_mask & true_robot_mask))
             self.union += int(np.count_nonzero(robot_mask | true_robot_mask))
@@ -151,6 +154,7 @@ class FidelityAccumulator:
             "psnr_region_db": mean(self.psnr_region),
             "ssim": mean(self.ssim_whole),
             "ssim_region": mean(self.ssim_region),
+            "psnr_robot_db": mean(self.psnr_robot),
             "robot_iou": (self.inter / self.union) if self.union else float("nan"),
             "depth_median_mm": self.depth.percentile(50),
             "depth_p95_mm": self.depth.percentile(95),

@@ -45,7 +45,7 @@ from pipeline.report import EpisodeRecord, RunReport
 from schemas.calibration import Calibration, load_calibration
 from schemas.config import DatasetConfig, DatasetPaths, load_dataset_config
 from schemas.errors import InputError
-from stages.write import LeRobotWriter, airexo_metadata, episode_to_write
+from stages.write import MIN_EPISODE_FRAMES, LeRobotWriter, airexo_metadata, episode_to_write
 
 DEFAULT_CACHE_NAME = ".airexo-cache"
 PROJECT = "airexo-adapt"
@@ -192,8 +192,11 @@ class EpisodeSink:
                         f"({'; '.join(rec.reasons)})")
             return
         ep = episode_to_write(ingested, self._value(graph, "pose"), self._value(graph, "visual"), verdict)
-        if ep.n_frames == 0:
-            rec.reasons = ["no frames left after sampling"]
+        if ep.n_frames < MIN_EPISODE_FRAMES:
+            rec.reasons = [f"{ep.n_frames} frame(s) left after sampling; a LeRobot episode needs "
+                           f"{MIN_EPISODE_FRAMES}"]
+            self._print(f"[{'write':<15} {src.index + 1:>3}/{len(self.graphs)}] {src.label}: rejected "
+                        f"({rec.reasons[0]})")
             return
         if self.writer is None:
             self._open(ingested, ep.rgb.shape[1:3])

@@ -20,7 +20,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     summary = generate_sample(args.out, seed=args.seed, n_episodes=args.episodes, short=args.short, mode=args.mode)
     for ep in summary.episodes:
-        print(f"episode {ep['index']}: {ep['source']}, {ep['frames']} frames, {ep['duration_s']} s, task {ep['task']!r}")
+        print(f"episode {ep['index']}: {ep['source']}, {ep['frames']} frames, {ep['duration_s']} s, "
+              f"task {ep['task']!r}")
     print(f"wrote {summary.out_dir} in {summary.seconds:.1f} s")
     return 0
 

@@ -19,6 +19,8 @@ ENCODER_RESOLUTION_RAD = TWO_PI / ENCODER_TICKS
 
 N_WRAPPING_JOINTS = 2
 """Joints per arm whose zero is placed so that ordinary motion crosses the 0 / 2pi seam."""
+BIG_MOVERS = (0, 1, 3, 5)
+"""Indices of joints 1, 2, 4 and 6: the ones that swing by tenths of a radian in every episode."""
 
 
 def wrap_to_turn(angle_rad: np.ndarray) -> np.ndarray:
@@ -61,7 +63,8 @@ def random_encoder_zeros(rng: np.random.Generator, joint_sign: np.ndarray, q_hom
     what the pipeline's modulo handling must survive.
     """
     zeros = rng.uniform(0.0, TWO_PI, size=7)
-    wrapping = rng.choice(7, size=N_WRAPPING_JOINTS, replace=False)
+    # Among the joints a pick-and-place moves most (shoulder yaw and pitch, elbow, wrist pitch).
+    wrapping = rng.choice(np.array(BIG_MOVERS), size=N_WRAPPING_JOINTS, replace=False)
     for j in wrapping:
         # Reading at home = zero + sign * q_home; make it a few ticks either side of the seam.
         offset = rng.uniform(-0.04, 0.04)

@@ -47,7 +47,7 @@ TCP_OFFSET_M = (0.0, 0.0, TCP_Z_M)
 
 DEFAULT_EPISODES = 3
 SHORT_EPISODES = 2
-EPISODE_S = (11.0, 13.5)
+EPISODE_S = (10.5, 12.5)
 SHORT_EPISODE_S = (2.8, 3.3)
 ENCODER_LEAD_S = 0.15
 """Encoders start this long before the camera and stop this long after it (the rig starts them first)."""
@@ -185,9 +185,9 @@ def plan_files(scene: Scene, fks: dict[str, FastArmFk], seed: int, n_episodes: i
             t = slots[-1].end_s + (frng.uniform(1.0, 1.4) if markers else 0.0)
         camera_start = ENCODER_LEAD_S
         camera_end = slots[-1].end_s + (frng.uniform(0.3, 0.6) if markers else 0.0)
-        files.append(FilePlan(index=f, name=f"session_{f:03d}.mcap", variant=RECORDING_VARIANTS[f % len(RECORDING_VARIANTS)],
-                              slots=slots, markers=markers, t0_ns=t_session_ns, camera_start_s=camera_start,
-                              camera_end_s=camera_end))
+        variant = RECORDING_VARIANTS[f % len(RECORDING_VARIANTS)]
+        files.append(FilePlan(index=f, name=f"session_{f:03d}.mcap", variant=variant, slots=slots, markers=markers,
+                              t0_ns=t_session_ns, camera_start_s=camera_start, camera_end_s=camera_end))
         t_session_ns += int((camera_end + 2 * ENCODER_LEAD_S + frng.uniform(15.0, 40.0)) * 1e9)
     return files
 
@@ -361,8 +361,9 @@ class SampleGenerator:
         so a saver thread overlaps it with the next frames. Returns the futures of the summaries.
         """
         frng = _rng(self.seed, _RNG_FILE, 1000 + fp.index)
-        cam_ns = timing.jittered_stamps_ns(fp.t0_ns + int(fp.camera_start_s * 1e9), fp.t0_ns + int(fp.camera_end_s * 1e9),
-                                           timing.CAMERA_RATE_HZ, timing.CAMERA_JITTER_S, frng)
+        cam_ns = timing.jittered_stamps_ns(fp.t0_ns + int(fp.camera_start_s * 1e9),
+                                           fp.t0_ns + int(fp.camera_end_s * 1e9), timing.CAMERA_RATE_HZ,
+                                           timing.CAMERA_JITTER_S, frng)
         enc_ns = timing.jittered_stamps_ns(fp.t0_ns, fp.t0_ns + int(fp.end_s * 1e9), timing.ENCODER_RATE_HZ,
                                            timing.ENCODER_JITTER_S, frng)
         cam_t = (cam_ns - fp.t0_ns) / 1e9
@@ -382,46 +383,54 @@ class SampleGenerator:
                                                    for i, s in enumerate(enc_ns)]
         events += [(int(s) + IMAGE_LATENCY_NS, 2, "frame", i) for i, s in enumerate(cam_ns)]
         if fp.markers:
-            for k, (slot, start_ns, stop_ns) in enumerate(spans):
+            for k, (_, start_ns, stop_ns) in enumerate(spans):
                 events += [(start_ns, 0, "start", k), (stop_ns, 0, "stop", k)]
         events.sort()
 
         accs = {k: _GtAccumulator(slot, f"{fp.name}#{k}") for k, (slot, _, _) in enumerate(spans)}
         summaries = []
         writer = _Writer(path, fp.variant, self.scene)
+        render_pool = ThreadPoolExecutor(max_workers=1)
         try:
             for _, _, kind, i in events:
                 if kind == "joints":
-                    writer.w.write_joints(int(enc_ns[i]), names, positions[i], log_time_ns=int(enc_ns[i]) + JOINT_LATENCY_NS)
+                    stamp = int(enc_ns[i])
+                    writer.w.write_joints(stamp, names, positions[i], log_time_ns=stamp + JOINT_LATENCY_NS)
                 elif kind == "start":
                     writer.w.write_episode(spans[i][1], f"start:{spans[i][0].task}")
                 elif kind == "stop":
                     writer.w.write_episode(spans[i][2], "stop")
-                    summaries.append(saver.submit(accs.pop(i).save, gt_dir / f"episode_{spans[i][0].index}.npz"))
                 else:
-                    self._frame(writer, fp, spans, accs, links, truth, cam_ns, cam_t, i)
+                    self._frame(writer, fp, spans, accs, links, truth, cam_ns, cam_t, i, render_pool)
+                    for k in [k for k in accs if cam_ns[i] > spans[k][2]]:  # episode k is complete
+                        summaries.append(saver.submit(accs.pop(k).save, gt_dir / f"episode_{spans[k][0].index}.npz"))
         finally:
+            render_pool.shutdown()
             writer.close()
-        if not fp.markers:
-            summaries.append(saver.submit(accs.pop(0).save, gt_dir / f"episode_{fp.slots[0].index}.npz"))
+        for k in list(accs):
+            summaries.append(saver.submit(accs.pop(k).save, gt_dir / f"episode_{spans[k][0].index}.npz"))
         return summaries
 
     def _frame(self, writer: _Writer, fp: FilePlan, spans: list, accs: dict, links: dict, truth: dict,
-               cam_ns: np.ndarray, cam_t: np.ndarray, i: int) -> None:
+               cam_ns: np.ndarray, cam_t: np.ndarray, i: int, render_pool: ThreadPoolExecutor) -> None:
         t = float(cam_t[i])
         slot = active_slot(fp, t)
         objs = object_poses(self.scene, slot, self.fks, t)
         lp = {arm: {name: T[i] for name, T in links[arm].items()} for arm in self.arms}
         hp = {arm: {name: T[0] for name, T in human.human_arm_poses(
             arm, (self.scene.T_world_base[arm] @ links[arm]["link7"][i])[None]).items()} for arm in self.arms}
+        in_spans = [k for k, (_, start_ns, stop_ns) in enumerate(spans) if start_ns <= cam_ns[i] <= stop_ns]
+        # The robot-domain render runs in a second thread while this one renders and degrades the
+        # recorded frame (the renderer is thread-safe; ray casting and numpy release the GIL).
+        robot_job = render_pool.submit(self.renderer.render_robot, objs, lp) if in_spans else None
         rec = self.renderer.render_recorded(objs, lp, hp)
         nrng = _rng(self.seed, _RNG_FRAME, fp.index, i)
         rgb = sensors.add_rgb_noise(rec.rgb, self.noise, nrng)
         depth = sensors.add_depth_noise(rec.depth_m, rec.normal_camera, self.scene.intrinsics.K, self.noise, nrng)
         writer.frame(int(cam_ns[i]), rgb, depth)
-        for k, (_, start_ns, stop_ns) in enumerate(spans):
-            if start_ns <= cam_ns[i] <= stop_ns and k in accs:
-                robot = self.renderer.render_robot(objs, lp)
+        if robot_job is not None:
+            robot = robot_job.result()
+            for k in in_spans:
                 acc = accs[k]
                 state, joints = self.state_rows(truth, i)
                 acc.stamps.append(int(cam_ns[i]))

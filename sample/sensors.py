@@ -66,45 +66,25 @@ def add_rgb_noise(rgb: np.ndarray, noise: NoisePool, rng: np.random.Generator) -
     return np.clip(noisy, 0, 255).astype(np.uint8)
 
 
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+_RIGHT = np.ones((1, DEPTH_SHADOW_PX + 1), np.uint8)
+
+
 def depth_discontinuity_holes(depth_m: np.ndarray) -> np.ndarray:
-    """Pixels (H, W) bool on the far side of a depth discontinuity, widened into a stereo shadow."""
+    """Pixels (H, W) bool on the far side of a depth discontinuity, widened into a stereo shadow.
+
+    A pixel is lost when a 4-neighbour is nearer by more than the jump threshold, and also when
+    anything within ``DEPTH_SHADOW_PX`` pixels to its right is: the left imager sees that strip
+    of background, the right one does not, so stereo matching has nothing to match there.
+    """
     z = depth_m.astype(np.float32)
     valid = z > 0
-    far_side = np.zeros(z.shape, dtype=bool)
-    # Compare with the four neighbours; mark the farther pixel of every jump (an empty pixel counts as far).
-    for axis in (0, 1):
-        a = z[:-1, :] if axis == 0 else z[:, :-1]
-        b = z[1:, :] if axis == 0 else z[:, 1:]
-        va = valid[:-1, :] if axis == 0 else valid[:, :-1]
-        vb = valid[1:, :] if axis == 0 else valid[:, 1:]
-        near = np.minimum(np.where(va, a, np.inf), np.where(vb, b, np.inf))
-        jump = np.abs(a - b) > np.maximum(0.02, DEPTH_EDGE_REL * near)
-        both = va & vb & jump
-        a_far = both & (a > b)
-        b_far = both & (b > a)
-        if axis == 0:
-            far_side[:-1, :] |= a_far
-            far_side[1:, :] |= b_far
-        else:
-            far_side[:, :-1] |= a_far
-            far_side[:, 1:] |= b_far
-    # The occlusion shadow extends to the left of the near surface's edge (left imager is the reference).
-    kernel = np.zeros((1, 2 * DEPTH_SHADOW_PX + 1), dtype=np.uint8)
-    kernel[0, DEPTH_SHADOW_PX:] = 1  # dilating with the right half pushes the band leftwards
-    shadow = cv2.dilate(far_side.astype(np.uint8), kernel) > 0
-    # Never shadow the near surface itself: only pixels that are clearly behind a close neighbour.
-    return shadow & valid & _behind_neighbour(z, valid)
-
-
-def _behind_neighbour(z: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Pixels farther than the nearest valid pixel within the shadow width to their right (plus margin)."""
-    inf = np.where(valid, z, np.inf)
-    nearest_right = inf.copy()
-    for k in range(1, DEPTH_SHADOW_PX + 2):
-        nearest_right[:, :-k] = np.minimum(nearest_right[:, :-k], inf[:, k:])
-    nearest_vert = np.minimum(np.vstack([inf[1:], inf[-1:]]), np.vstack([inf[:1], inf[:-1]]))
-    nearest = np.minimum(nearest_right, nearest_vert)
-    return z > nearest + np.maximum(0.02, DEPTH_EDGE_REL * nearest)
+    zz = np.where(valid, z, np.float32(1e3))  # empty pixels never count as the nearer side
+    near4 = cv2.erode(zz, _CROSS, borderType=cv2.BORDER_REPLICATE)
+    # anchor (0, 0): min over this pixel and the DEPTH_SHADOW_PX pixels to its right
+    near_right = cv2.erode(zz, _RIGHT, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+    near = np.minimum(near4, near_right)
+    return valid & (z - near > np.maximum(np.float32(0.02), np.float32(DEPTH_EDGE_REL) * near))
 
 
 @functools.lru_cache(maxsize=4)

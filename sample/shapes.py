@@ -86,11 +86,11 @@ def pose(xyz: tuple[float, float, float] | np.ndarray, yaw_rad: float = 0.0) -> 
     return T
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+def look_at(eye: np.ndarray, target: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
     """T_world_camera of an OpenCV camera (x right, y down, z forward) at ``eye`` looking at ``target``."""
     z = target - eye
     z = z / np.linalg.norm(z)
-    x = np.cross(z, up)
+    x = np.cross(z, np.asarray(up, dtype=np.float64))
     x = x / np.linalg.norm(x)
     y = np.cross(z, x)
     T = np.eye(4)

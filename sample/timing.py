@@ -19,11 +19,11 @@ def jittered_stamps_ns(start_ns: int, end_ns: int, rate_hz: float, jitter_s: flo
                        rng: np.random.Generator) -> np.ndarray:
     """Stamps (int64 ns) from ``start_ns`` up to ``end_ns`` at ``rate_hz`` with Gaussian jitter.
 
-    Jitter is clipped to a third of the period so stamps stay strictly increasing.
+    Jitter is clipped to a third of the period so stamps stay strictly increasing; the first and
+    last stamps are clamped into the interval (so the count is always ``floor(span * rate) + 1``).
     """
     period_ns = 1e9 / rate_hz
     n = int(np.floor((end_ns - start_ns) / period_ns)) + 1
     nominal = start_ns + np.arange(n, dtype=np.float64) * period_ns
     jitter = np.clip(rng.normal(0.0, jitter_s * 1e9, size=n), -period_ns / 3, period_ns / 3)
-    stamps = np.rint(nominal + jitter).astype(np.int64)
-    return stamps[(stamps >= start_ns) & (stamps <= end_ns)]
+    return np.clip(np.rint(nominal + jitter).astype(np.int64), start_ns, end_ns)

@@ -84,10 +84,45 @@ class DepthConfig:
     robot_over_invalid: write the robot's depth where the scene has no reading (a real sensor would
         see the robot there). robot_margin_mm: the robot wins a tie within this margin (contact with
         the table or an object).
+    denoise: average each pixel's readings over time while they agree (static scene), restarting
+        when they change (something moved). Off by default: the deployed robot's camera is just as
+        noisy, and a policy trained on cleaner depth than it will see meets a gap; on for measuring
+        against noise-free ground truth, or for policies that want it. denoise_frames caps the
+        average; denoise_sigma_per_m2 is the sensor noise model (sigma = this * z^2, z in m, in m).
     """
 
     robot_over_invalid: bool = True
     robot_margin_mm: float = 5.0
+    denoise: bool = False
+    denoise_frames: int = 16
+    denoise_sigma_per_m2: float = 0.003
+
+
+class TemporalDepthFilter:
+    """Running per-pixel mean of agreeing readings (a static scene's depth, denoised); O(H*W) state.
+
+    A reading farther than 3 sigma (+2 mm) from the mean restarts the average at that reading, so
+    moving things are followed at once. Invalid readings (0) stay 0 and leave the average alone.
+    """
+
+    def __init__(self, height: int, width: int, max_frames: int = 16, sigma_per_m2: float = 0.003) -> None:
+        self._mean = np.zeros((height, width), dtype=np.float32)
+        self._count = np.zeros((height, width), dtype=np.float32)
+        self.max_frames = float(max_frames)
+        self.sigma_per_m2 = float(sigma_per_m2)
+
+    def __call__(self, depth_mm: np.ndarray) -> np.ndarray:
+        d = depth_mm.astype(np.float32)
+        valid = d > 0
+        z_m = self._mean * 1e-3
+        limit = 3.0 * self.sigma_per_m2 * 1000.0 * z_m * z_m + 2.0
+        agree = valid & (self._count > 0) & (np.abs(d - self._mean) <= limit)
+        restart = valid & ~agree
+        self._count = np.where(agree, np.minimum(self._count + 1.0, self.max_frames), self._count)
+        self._count[restart] = 1.0
+        self._mean = np.where(agree, self._mean + (d - self._mean) / self._count, self._mean)
+        self._mean[restart] = d[restart]
+        return np.where(valid, np.round(self._mean), 0).astype(np.uint16)
 
 
 def robot_in_front(robot_depth_m: np.ndarray, scene_depth_mm: np.ndarray, margin_mm: float) -> np.ndarray:

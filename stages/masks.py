@@ -37,9 +37,12 @@ class MaskConfig:
 
     exo_dilate_px: grow the rendered exoskeleton silhouette by this many pixels (calibration error,
         rolling shutter, edge pixels of mixed colour). The one a user is most likely to change.
-    fg_tol_mm, fg_tol_frac: a pixel is "in front of the background" when its depth is closer than
-        the background depth by more than ``fg_tol_mm + fg_tol_frac * background``; the relative
-        part follows the sensor's noise, which grows with distance.
+    fg_tol_mm, fg_tol_frac, fg_tol_per_m2: a pixel is "in front of the background" when its depth
+        is closer than the background depth z by more than ``fg_tol_mm + fg_tol_frac * z +
+        fg_tol_per_m2 * z^2`` (z in m for the last term, result in mm); the quadratic part follows
+        a stereo camera's noise (about 3 mm at 1 m, 12 mm at 2 m for a D4xx: ~3 sigma here).
+    bridge_px: gaps up to twice this wide (invalid-depth lines at depth steps, e.g. where a forearm
+        meets a sleeve) do not split the arm into separate blobs.
     seed_radius_m: hands are searched within this metric radius of the handles (converted to
         pixels with the handle's depth), since the hand wraps around the handle.
     human_dilate_px: grow the geometric human mask by this much (depth edges are blurred and lag
@@ -47,15 +50,23 @@ class MaskConfig:
     min_component_px: foreground blobs smaller than this never seed anything (speckle noise).
     persist_frames: how many frames a pixel stays human after it stops being connected to a seed,
         as long as it is still in front of the background.
+    grip_radius_m, grip_tol_mm: the *grip zone* -- pixels within this metric radius of the rendered
+        gripper fingers whose depth is within the tolerance of the fingers' depth -- holds the
+        grasped object, which must stay in the image even where it touches the forearm in the
+        picture (the hand is on the handle, several centimetres from the fingers in 3-D).
     """
 
     exo_dilate_px: int = 3
     fg_tol_mm: float = 15.0
     fg_tol_frac: float = 0.01
+    fg_tol_per_m2: float = 10.0
+    bridge_px: int = 2
     seed_radius_m: float = 0.06
     human_dilate_px: int = 2
     min_component_px: int = 20
     persist_frames: int = 3
+    grip_radius_m: float = 0.04
+    grip_tol_mm: float = 40.0
 
 
 class PersonSegmenter(Protocol):
@@ -78,19 +89,27 @@ def dilate(mask: np.ndarray, px: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
 
 
-def foreground_limit(background_mm: np.ndarray, tol_mm: float, tol_frac: float) -> np.ndarray:
+def depth_tolerance_mm(z_mm: np.ndarray, tol_mm: float, tol_frac: float, tol_per_m2: float = 0.0) -> np.ndarray:
+    """How much nearer than ``z_mm`` a reading must be to count as a different, nearer surface (mm)."""
+    z = np.asarray(z_mm, dtype=np.float32)
+    return tol_mm + tol_frac * z + tol_per_m2 * (z * 1e-3) ** 2
+
+
+def foreground_limit(background_mm: np.ndarray, tol_mm: float, tol_frac: float, tol_per_m2: float = 0.0
+                     ) -> np.ndarray:
     """uint16 threshold image: depth below it is "in front of the background"; 0 where the background is unknown."""
     bg = background_mm.astype(np.float32)
-    limit = np.floor(bg - (tol_mm + tol_frac * bg))
+    limit = np.floor(bg - depth_tolerance_mm(bg, tol_mm, tol_frac, tol_per_m2))
     return np.where(bg > 0, np.clip(limit, 0, 65535), 0).astype(np.uint16)
 
 
-def foreground_mask(depth_mm: np.ndarray, background_mm: np.ndarray, tol_mm: float, tol_frac: float) -> np.ndarray:
+def foreground_mask(depth_mm: np.ndarray, background_mm: np.ndarray, tol_mm: float, tol_frac: float,
+                    tol_per_m2: float = 0.0) -> np.ndarray:
     """Pixels whose depth is clearly in front of the background; False where either depth is invalid (0).
 
-    In millimetres: ``0 < depth < background - (tol_mm + tol_frac * background)``.
+    In millimetres: ``0 < depth < background - tolerance(background)`` (:func:`depth_tolerance_mm`).
     """
-    return _fg(depth_mm, foreground_limit(background_mm, tol_mm, tol_frac))
+    return _fg(depth_mm, foreground_limit(background_mm, tol_mm, tol_frac, tol_per_m2))
 
 
 def _fg(depth_mm: np.ndarray, limit: np.ndarray) -> np.ndarray:
@@ -133,8 +152,27 @@ def seed_region(seed_parts_mask: np.ndarray, seed_depth_m: np.ndarray, fx: float
     return cv2.dilate(seed_parts_mask.astype(np.uint8), kernel).astype(bool)
 
 
+def grip_zone(
+    grip_mask: np.ndarray, exo_depth_m: np.ndarray, depth_mm: np.ndarray, fx: float, radius_m: float, tol_mm: float
+) -> np.ndarray:
+    """Recorded pixels near the rendered gripper fingers in 3-D: image distance below ``radius_m`` (at the
+    fingers' depth) and depth between the nearest and farthest finger depth around, +- ``tol_mm``."""
+    if not grip_mask.any():
+        return np.zeros(grip_mask.shape, dtype=bool)
+    finger_mm = np.zeros(grip_mask.shape, dtype=np.uint16)
+    np.copyto(finger_mm, (exo_depth_m * 1000.0).astype(np.uint16), where=grip_mask)
+    z = float(np.median(finger_mm[grip_mask]))
+    px = max(1, int(round(fx * radius_m * 1000.0 / max(z, 10.0))))
+    kernel = np.ones((2 * px + 1, 2 * px + 1), np.uint8)  # square: separable, fast
+    far = cv2.dilate(finger_mm, kernel)
+    near = cv2.erode(np.where(grip_mask, finger_mm, np.uint16(65535)), kernel)
+    d = depth_mm.astype(np.int32)
+    return (far > 0) & (d > 0) & (d >= near.astype(np.int32) - tol_mm) & (d <= far.astype(np.int32) + tol_mm)
+
+
 def visible_exoskeleton(
-    exo_mask: np.ndarray, exo_depth_m: np.ndarray, depth_mm: np.ndarray, dilate_px: int, tol_mm: float, tol_frac: float
+    exo_mask: np.ndarray, exo_depth_m: np.ndarray, depth_mm: np.ndarray, dilate_px: int, tol_mm: float,
+    tol_frac: float, tol_per_m2: float = 0.0
 ) -> np.ndarray:
     """The rendered exoskeleton grown by ``dilate_px``, minus pixels clearly *in front of* it.
 
@@ -155,7 +193,7 @@ def visible_exoskeleton(
     grown = exo_mm < 65535
     # "clearly in front": nearer than the exoskeleton by the tolerance (integer mm, no float image)
     limit = exo_mm.astype(np.int32)
-    limit -= (tol_mm + tol_frac * limit).astype(np.int32)
+    limit -= depth_tolerance_mm(limit, tol_mm, tol_frac, tol_per_m2).astype(np.int32)
     in_front = (depth_mm > 0) & (depth_mm < limit)
     return grown & ~in_front
 
@@ -247,7 +285,8 @@ class HumanMasker:
     ) -> None:
         self.config = config or MaskConfig()
         self.background_mm = np.asarray(background_mm, dtype=np.uint16)
-        self._fg_limit = foreground_limit(self.background_mm, self.config.fg_tol_mm, self.config.fg_tol_frac)
+        cfg = self.config
+        self._fg_limit = foreground_limit(self.background_mm, cfg.fg_tol_mm, cfg.fg_tol_frac, cfg.fg_tol_per_m2)
         self.fx = float(fx)
         self.segmenter = segmenter
         self.segmenter_threshold = float(segmenter_threshold)
@@ -261,22 +300,38 @@ class HumanMasker:
         exo_mask: np.ndarray,
         seed_mask: np.ndarray,
         exo_depth_m: np.ndarray,
+        grip_mask: np.ndarray | None = None,
     ) -> MaskResult:
         """Masks for one frame.
 
         rgb (H, W, 3) uint8 and depth_mm (H, W) uint16 are the recorded frame; ``exo_mask`` is the
         rendered exoskeleton silhouette (H, W) bool, ``seed_mask`` its handle pixels (H, W) bool
-        (where the hands hold it; pass ``exo_mask`` when the model has no handle links) and
-        ``exo_depth_m`` the rendered exoskeleton depth (metres, 0 = none).
+        (where the hands hold it; pass ``exo_mask`` when the model has no handle links),
+        ``exo_depth_m`` the rendered exoskeleton depth (metres, 0 = none) and ``grip_mask`` its
+        gripper fingers' pixels (optional: protects a grasped object).
         """
         cfg = self.config
-        exo = visible_exoskeleton(exo_mask, exo_depth_m, depth_mm, cfg.exo_dilate_px, cfg.fg_tol_mm, cfg.fg_tol_frac)
+        exo = visible_exoskeleton(exo_mask, exo_depth_m, depth_mm, cfg.exo_dilate_px, cfg.fg_tol_mm, cfg.fg_tol_frac,
+                                  cfg.fg_tol_per_m2)
+        protected = None
+        if grip_mask is not None and grip_mask.any():
+            protected = grip_zone(grip_mask, exo_depth_m, depth_mm, self.fx, cfg.grip_radius_m, cfg.grip_tol_mm)
+            protected &= ~exo_mask  # the fingers themselves are exoskeleton
+            exo &= ~protected  # nor does the dilation ring eat into the grasped object
         seeds = seed_region(seed_mask, exo_depth_m, self.fx, cfg.seed_radius_m)
         fg = _fg(depth_mm, self._fg_limit)
         # The exoskeleton itself is masked anyway; removing it from the candidates splits a held
         # object (touching the gripper) from the hand (touching the handle).
         cand = fg & ~exo
-        connected = components_touching(cand, seeds, cfg.min_component_px)
+        if protected is not None:
+            cand &= ~protected
+        if cfg.bridge_px > 0:
+            # connect across thin gaps (invalid-depth lines at depth steps), then keep only pixels that
+            # are foreground or have no reading: the bridge itself is not evidence of a human
+            bridged = components_touching(dilate(cand, cfg.bridge_px), seeds, cfg.min_component_px)
+            connected = bridged & (cand | ((depth_mm == 0) & ~exo))
+        else:
+            connected = components_touching(cand, seeds, cfg.min_component_px)
         if self.segmenter is not None:
             person = self.segmenter(rgb, seeds | connected) >= self.segmenter_threshold
             # gate: a segmenter blob counts only if it touches the exoskeleton or the geometric hands
@@ -285,6 +340,8 @@ class HumanMasker:
         self._age = np.where(connected, 0, np.minimum(self._age.astype(np.int16) + 1, 255)).astype(np.uint8)
         hands = connected | (fg & (self._age <= cfg.persist_frames))
         hands = dilate(hands, cfg.human_dilate_px)
+        if protected is not None:
+            hands &= ~protected
         return MaskResult(human=hands | exo, exo=exo, hands=hands & ~exo)
 
 

@@ -41,14 +41,18 @@ def bbox(mask: np.ndarray, pad: int = 0) -> tuple[slice, slice] | None:
 
 
 def feather_alpha(visible: np.ndarray, feather_px: int) -> np.ndarray:
-    """Alpha in [0, 1]: 1 inside, ramping down over ``feather_px`` pixels at the edge, 0 outside."""
+    """Alpha in [0, 1]: 1 inside, ramping down over ``feather_px`` pixels at the edge, 0 outside.
+
+    The box-blurred silhouette is mapped to ``0.5 + 0.5 * blur`` inside, so the outermost robot pixel
+    keeps 75-85 % of the robot (a straight edge, a corner): about the half-pixel edge blur of a real
+    camera, not the much softer edge of a plain 3x3 blur.
+    """
     a = visible.astype(np.float32)
     if feather_px <= 0:
         return a
     k = 2 * feather_px + 1
     blurred = cv2.blur(a, (k, k), borderType=cv2.BORDER_REPLICATE)
-    # map the blurred ramp so that a pixel whose whole window is robot stays exactly 1
-    return np.where(visible, np.clip(blurred, 0.0, 1.0), 0.0).astype(np.float32)
+    return np.where(visible, np.clip(0.5 + 0.5 * blurred, 0.0, 1.0), 0.0).astype(np.float32)
 
 
 def composite_robot(

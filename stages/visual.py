@@ -28,7 +28,13 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol
 import numpy as np
 
 from schemas.episode import IngestedEpisode, VisualEpisode
-from stages.depth_adapt import DepthConfig, ReferenceScene, adapt_depth, episode_reference_depth
+from stages.depth_adapt import (
+    DepthConfig,
+    ReferenceScene,
+    TemporalDepthFilter,
+    adapt_depth,
+    episode_reference_depth,
+)
 from stages.inpaint import FirstSeen, InpaintConfig, TemporalInpainter, visible_for_learning
 from stages.masks import HumanMasker, MaskConfig, PersonSegmenter, dilate, make_segmenter, static_background_depth
 from stages.overlay import OverlayConfig, composite_visible
@@ -48,9 +54,12 @@ class VisualConfig:
         ``mediapipe+hands`` (bundled models), ``sam2:<checkpoint>`` (local SAM-2).
     depth_fill: where the depth behind the human comes from: ``temporal`` (the inpainter's per-pixel
         nearest visible frame) or ``reference`` (the paper's rule: first frame + empty workspace).
-    background_samples: frames used for the static background depth (bounded memory).
+    background_samples: frames used for the static background depth (bounded memory);
+        background_quantile: which order statistic of them is "behind the human" (see
+        :func:`stages.masks.static_background_depth`).
     seed_links: exoskeleton links the hands hold (the handle is on ``link7`` of the builtin AirExo-2);
-        hands/arms are grown from there.
+        hands/arms are grown from there. grip_links: its gripper fingers (a held object near them
+        is protected from the mask); links missing from the URDF are ignored.
     """
 
     masks: MaskConfig = field(default_factory=MaskConfig)
@@ -61,7 +70,9 @@ class VisualConfig:
     segmenter: str = "none"
     depth_fill: Literal["temporal", "reference"] = "temporal"
     background_samples: int = 24
+    background_quantile: float = 0.9
     seed_links: tuple[str, ...] = ("link7",)
+    grip_links: tuple[str, ...] = ("left_finger", "right_finger")
 
 
 @dataclass
@@ -71,6 +82,7 @@ class ExoFrame:
     mask: np.ndarray  # (H, W) bool
     seed_mask: np.ndarray  # (H, W) bool: pixels of the seed (handle) links
     depth_m: np.ndarray  # (H, W) float32
+    grip_mask: np.ndarray | None = None  # (H, W) bool: gripper finger pixels (protects a held object)
 
 
 @dataclass
@@ -90,24 +102,38 @@ class RenderSource(Protocol):
 
 
 class Profile:
-    """Wall-clock seconds per named stage, summed over frames (for the per-stage breakdown)."""
+    """Seconds per named stage, summed over frames: wall clock and process CPU time (all threads).
+
+    CPU time is what "frames/s per core" needs, and it is also far less disturbed than wall time
+    by other jobs sharing the machine.
+    """
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
+        self.cpu_seconds: dict[str, float] = {}
         self.frames = 0
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             yield
         finally:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+            self.cpu_seconds[name] = self.cpu_seconds.get(name, 0.0) + time.process_time() - c0
 
-    def ms_per_frame(self) -> dict[str, float]:
-        """Stage -> milliseconds per frame (total included)."""
+    def merge(self, other: Profile) -> None:
+        """Add another profile's seconds and frames into this one."""
+        for mine, theirs in ((self.seconds, other.seconds), (self.cpu_seconds, other.cpu_seconds)):
+            for k, v in theirs.items():
+                mine[k] = mine.get(k, 0.0) + v
+        self.frames += other.frames
+
+    def ms_per_frame(self, cpu: bool = False) -> dict[str, float]:
+        """Stage -> milliseconds per frame (total included); ``cpu=True``: CPU ms (core-ms) per frame."""
         n = max(self.frames, 1)
-        out = {k: 1000.0 * v / n for k, v in self.seconds.items()}
+        src = self.cpu_seconds if cpu else self.seconds
+        out = {k: 1000.0 * v / n for k, v in src.items()}
         out["total"] = sum(out.values())
         return out
 
@@ -148,6 +174,7 @@ def compute_masks(
             (depth_mm[i] for i in picks),
             (dilate(cache[int(i)].mask, config.masks.exo_dilate_px) for i in picks),
             reference.depth_mm if reference is not None else None,
+            config.background_quantile,
         )
     masker = HumanMasker(bg, fx, config.masks, segmenter)
     first = FirstSeen(h, w)
@@ -155,7 +182,7 @@ def compute_masks(
         with prof.stage("render_exo"):
             exo = cache.pop(i) if i in cache else renders.exo(i)
         with prof.stage("masks"):
-            m = masker(rgb[i], depth_mm[i], exo.mask, exo.seed_mask, exo.depth_m)
+            m = masker(rgb[i], depth_mm[i], exo.mask, exo.seed_mask, exo.depth_m, exo.grip_mask)
             human_mask_out[i] = m.human
         with prof.stage("inpaint"):
             first.observe(rgb[i], depth_mm[i], visible_for_learning(m.human, config.inpaint.observe_margin_px))
@@ -181,6 +208,8 @@ def iter_adapted(
         reference.depth_mm if reference is not None else None,
     )
     refiner = make_refiner(config.refine)
+    denoise = (TemporalDepthFilter(h, w, config.depth.denoise_frames, config.depth.denoise_sigma_per_m2)
+               if config.depth.denoise else None)
     ep_ref = None
     if config.depth_fill == "reference":
         ep_ref = episode_reference_depth(depth_mm[0], human_mask[0], reference.depth_mm if reference else None)
@@ -192,7 +221,8 @@ def iter_adapted(
             robot = renders.robot(i)
         with prof.stage("depth"):
             background = inp.depth_mm if ep_ref is None else ep_ref
-            out_depth, visible = adapt_depth(depth_mm[i], mask, background, robot.depth_m, config.depth)
+            recorded = depth_mm[i] if denoise is None else denoise(depth_mm[i])
+            out_depth, visible = adapt_depth(recorded, mask, background, robot.depth_m, config.depth)
         with prof.stage("refine"):
             robot_rgb = refiner(robot.rgb, robot.depth_m > 0, inp.rgb)
         with prof.stage("overlay"):
@@ -247,12 +277,53 @@ def adapt_visual(
 # Renders from the episode's joints (render/ + kinematics/)
 
 
+@dataclass
+class _Models:
+    """Renderers and kinematics for one (robot, exoskeleton, camera, arms) combination."""
+
+    robot: Any  # render.renderer.Renderer
+    exo: Any
+    robot_parts: dict[str, dict[str, list[int]]]
+    exo_parts: dict[str, dict[str, list[int]]]
+    robot_kin: dict[str, Any]  # arm -> kinematics.chain.ArmKinematics
+    exo_kin: dict[str, Any]
+
+
+_MODELS: dict[tuple, _Models] = {}
+"""Built models, reused by later episodes in this process (building takes seconds: meshes, BVHs, chains).
+A renderer draws only the parts it is given poses for, so sharing it between episodes is safe."""
+
+
+def _models(robot_urdf: str, exo_urdf: str, intrinsics: Any, joint_names: Mapping[str, Sequence[str]],
+            n_threads: int) -> _Models:
+    from kinematics.chain import ArmKinematics
+    from kinematics.descriptions import resolve_urdf
+    from render.renderer import Renderer
+
+    robot_path, exo_path = resolve_urdf(robot_urdf), resolve_urdf(exo_urdf)
+    arms = tuple((a, tuple(j)) for a, j in joint_names.items())
+    key = (str(robot_path), str(exo_path), int(intrinsics.width), int(intrinsics.height),
+           np.asarray(intrinsics.K, dtype=float).tobytes(), np.asarray(intrinsics.D, dtype=float).tobytes(), arms,
+           n_threads)
+    if key not in _MODELS:
+        robot, exo = Renderer(intrinsics, n_threads=n_threads), Renderer(intrinsics, n_threads=n_threads)
+        robot_parts, exo_parts, robot_kin, exo_kin = {}, {}, {}, {}
+        for arm, joints in arms:
+            robot_parts[arm] = robot.add_urdf(robot_path)
+            exo_parts[arm] = exo.add_urdf(exo_path)
+            robot_kin[arm] = ArmKinematics(robot_path, list(joints))
+            exo_kin[arm] = robot_kin[arm] if exo_path == robot_path else ArmKinematics(exo_path, list(joints))
+        _MODELS.clear()  # one dataset at a time: don't hold on to the previous one's meshes
+        _MODELS[key] = _Models(robot, exo, robot_parts, exo_parts, robot_kin, exo_kin)
+    return _MODELS[key]
+
+
 class EpisodeRenders:
     """:class:`RenderSource` for an episode: robot and exoskeleton URDFs posed by the recorded joints.
 
-    One renderer per model for the whole episode (geometry built once, parts moved per frame); link
-    poses come from FK for all frames at once. Both models are posed by the same robot joint angles
-    (the exoskeleton is kinematically isomorphic to the robot, which is the point of its design).
+    One renderer per model (geometry built once and reused across episodes, parts moved per frame);
+    link poses come from FK for all frames at once. Both models are posed by the same robot joint
+    angles (the exoskeleton is kinematically isomorphic to the robot, which is the point of its design).
     """
 
     def __init__(
@@ -265,38 +336,34 @@ class EpisodeRenders:
         exo_urdf: str,
         joint_names: Mapping[str, Sequence[str]],
         seed_links: Sequence[str] = ("link7",),
+        grip_links: Sequence[str] = ("left_finger", "right_finger"),
         n_threads: int = 0,
     ) -> None:
-        from kinematics.chain import ArmKinematics
-        from kinematics.descriptions import resolve_urdf
-        from render.renderer import Renderer
-
-        robot_path, exo_path = resolve_urdf(robot_urdf), resolve_urdf(exo_urdf)
-        self._robot = Renderer(intrinsics, n_threads=n_threads)
-        self._exo = Renderer(intrinsics, n_threads=n_threads)
         self._arms = list(joints_rad)
+        m = _models(robot_urdf, exo_urdf, intrinsics, {a: joint_names[a] for a in self._arms}, n_threads)
+        self._robot, self._exo = m.robot, m.exo
+        self._robot_parts, self._exo_parts = m.robot_parts, m.exo_parts
         self._T = {a: np.asarray(T_camera_base[a], dtype=np.float64) for a in self._arms}
-        self._robot_parts: dict[str, dict[str, list[int]]] = {}
-        self._exo_parts: dict[str, dict[str, list[int]]] = {}
         self._robot_poses: dict[str, dict[str, np.ndarray]] = {}
         self._exo_poses: dict[str, dict[str, np.ndarray]] = {}
         seed_ids: list[int] = []
+        grip_ids: list[int] = []
         for arm in self._arms:
-            self._robot_parts[arm] = self._robot.add_urdf(robot_path)
-            self._exo_parts[arm] = self._exo.add_urdf(exo_path)
             q = np.asarray(joints_rad[arm], dtype=np.float64)
             g = np.asarray(gripper_width_m[arm], dtype=np.float64)
-            robot_kin = ArmKinematics(robot_path, list(joint_names[arm]))
-            self._robot_poses[arm] = robot_kin.link_poses(q, g)
-            exo_kin = robot_kin if exo_path == robot_path else ArmKinematics(exo_path, list(joint_names[arm]))
-            self._exo_poses[arm] = exo_kin.link_poses(q, g)
+            self._robot_poses[arm] = m.robot_kin[arm].link_poses(q, g)
+            self._exo_poses[arm] = (self._robot_poses[arm] if m.exo_kin[arm] is m.robot_kin[arm]
+                                    else m.exo_kin[arm].link_poses(q, g))
             parts = self._exo_parts[arm]
             links = [ln for ln in seed_links if ln in parts] or [
                 ln for ln in parts if not any(k in ln for k in ("finger", "gripper"))
             ]
             for ln in links:
                 seed_ids.extend(parts[ln])
+            for ln in grip_links:
+                grip_ids.extend(parts.get(ln, []))
         self._seed_ids = np.array(sorted(set(seed_ids)), dtype=np.int32)
+        self._grip_ids = np.array(sorted(set(grip_ids)), dtype=np.int32)
 
     def _poses(self, parts: dict[str, dict[str, list[int]]], poses: dict[str, dict[str, np.ndarray]], i: int
                ) -> dict[int, np.ndarray]:
@@ -310,7 +377,8 @@ class EpisodeRenders:
     def exo(self, i: int) -> ExoFrame:
         r = self._exo.render(self._poses(self._exo_parts, self._exo_poses, i), shade=False)
         seed = np.isin(r.part_id, self._seed_ids) if self._seed_ids.size else r.mask
-        return ExoFrame(mask=r.mask, seed_mask=seed, depth_m=r.depth_m)
+        grip = np.isin(r.part_id, self._grip_ids) if self._grip_ids.size else None
+        return ExoFrame(mask=r.mask, seed_mask=seed, depth_m=r.depth_m, grip_mask=grip)
 
     def robot(self, i: int) -> RobotFrame:
         r = self._robot.render(self._poses(self._robot_parts, self._robot_poses, i), shade=True)
@@ -334,14 +402,17 @@ def visual_episode(
     (:func:`stages.depth_adapt.reference_scene` of ``reference.mcap``'s frames).
     """
     vcfg = visual or VisualConfig()
-    renders = EpisodeRenders(
-        joints_rad=ep.joints_rad,
-        gripper_width_m=ep.gripper_width_m,
-        intrinsics=ep.intrinsics,
-        T_camera_base={a: calibration.arms[a].T_camera_base for a in ep.joints_rad},
-        robot_urdf=config.robot_urdf,
-        exo_urdf=config.exoskeleton_urdf,
-        joint_names={a: config.arms[a].joints for a in ep.joints_rad},
-        seed_links=vcfg.seed_links,
-    )
-    return adapt_visual(ep.rgb, ep.depth_mm, renders, ep.intrinsics.fx, reference, vcfg, out, profile, on_frame)
+    prof = profile if profile is not None else Profile()
+    with prof.stage("render_setup"):
+        renders = EpisodeRenders(
+            joints_rad=ep.joints_rad,
+            gripper_width_m=ep.gripper_width_m,
+            intrinsics=ep.intrinsics,
+            T_camera_base={a: calibration.arms[a].T_camera_base for a in ep.joints_rad},
+            robot_urdf=config.robot_urdf,
+            exo_urdf=config.exoskeleton_urdf,
+            joint_names={a: config.arms[a].joints for a in ep.joints_rad},
+            seed_links=vcfg.seed_links,
+            grip_links=vcfg.grip_links,
+        )
+    return adapt_visual(ep.rgb, ep.depth_mm, renders, ep.intrinsics.fx, reference, vcfg, out, prof, on_frame)

@@ -46,6 +46,9 @@ AIREXO_META_PATH = Path("meta") / "airexo.json"
 PACE_FRAMES = 32
 """Frames we let LeRobot's encoder queue hold before waiting: bounds memory without risking a drop."""
 
+MIN_EPISODE_FRAMES = 2
+"""LeRobot 0.6 cannot store a one-frame episode (its streaming encoder computes no video stats for it)."""
+
 STALL_TIMEOUT_S = 300.0
 """How long the encoder may make no progress before the writer gives up (a hung codec, not a slow one)."""
 
@@ -54,10 +57,12 @@ def depth_encoder_config() -> Any:
     """LeRobot's depth encoder settings for the output (linear 12-bit codes, lossless HEVC)."""
     from lerobot.configs.video import DepthEncoderConfig
 
-    # lossless=1 is LeRobot's default for depth (we must keep it: the codes must survive exactly);
+    # lossless=1 is LeRobot's default for depth (we must keep it: the codes must survive exactly).
+    # bframes=0: with B-frames, a two-frame episode gets timestamps that LeRobot's concatenation of
+    # episode videos rejects ("non monotonically increasing dts"); without them dts == pts.
     # log-level=error stops x265 printing a banner per episode.
     return DepthEncoderConfig(depth_min=DEPTH_MIN_M, depth_max=DEPTH_MAX_M, use_log=False, preset=DEPTH_PRESET,
-                              extra_options={"x265-params": "lossless=1:log-level=error"})
+                              extra_options={"x265-params": "lossless=1:bframes=0:log-level=error"})
 
 
 @dataclass
@@ -286,8 +291,8 @@ class LeRobotWriter:
             raise RuntimeError("writer already finalized")
         self._check_shape(ep)
         n = ep.n_frames
-        if n == 0:
-            raise ValueError(f"{ep.label}: no frames to write")
+        if n < MIN_EPISODE_FRAMES:
+            raise ValueError(f"{ep.label}: {n} frame(s); LeRobot needs at least {MIN_EPISODE_FRAMES} per episode")
         t0 = time.perf_counter()
         enc = self._encoder
         if enc is not None and getattr(enc, "queue_maxsize", n + 1) < n + 1:

@@ -10,7 +10,9 @@ from stages.masks import (
     components_touching,
     dilate,
     foreground_mask,
+    median_nonzero,
     static_background_depth,
+    visible_exoskeleton,
 )
 
 H, W = 60, 80
@@ -118,13 +120,75 @@ def test_static_background_depth_median_excludes_exo_and_invalid() -> None:
     b[0, 0] = 500  # a passing hand in one sample out of three
     c = a.copy()
     c[0, 1] = 0  # invalid reading
+    b[1, 1] = c[1, 1] = 300  # the exoskeleton, rendered there in samples b and c
     ex = np.zeros((2, 2), bool)
     ex[1, 1] = True
     ref = np.full((2, 2), 1234, np.uint16)
     d = np.array([[0, 0], [0, 0]], np.uint16)
-    out = static_background_depth([a, b, c, d], [None, None, None, ex], reference_mm=None, quantile=0.5)
-    assert out[0, 0] == 1000 and out[0, 1] == 1000 and out[1, 0] == 1000
+    out = static_background_depth([a, b, c, d], [None, ex, ex, None], reference_mm=None, quantile=0.5)
+    assert out[0, 0] == 1000 and out[0, 1] == 1000  # the passing hand is outvoted, the invalid ignored
+    assert out[1, 1] == 1000  # 300 would win without the exclusion
+    assert static_background_depth([a, b, c, d], None, reference_mm=None, quantile=0.5)[1, 1] == 300
     # pixel excluded / invalid everywhere -> reference
     out2 = static_background_depth([d, d], None, reference_mm=ref)
     assert (out2 == 1234).all()
     assert (static_background_depth([d]) == 0).all()
+
+
+def test_grip_zone_protects_held_object_touching_the_forearm() -> None:
+    """A cup held by the fingers (at the fingers' depth) touches the forearm in the image: it stays."""
+    depth = np.full((H, W), 1000, np.uint16)
+    exo = np.zeros((H, W), bool)
+    exo[10:14, 10:40] = True
+    handle = np.zeros((H, W), bool)
+    handle[14:18, 20:24] = True
+    fingers = np.zeros((H, W), bool)
+    fingers[14:22, 36:38] = True
+    exo |= handle | fingers
+    exo_depth = np.where(exo, 0.6, 0.0).astype(np.float32)
+    depth[exo] = 600
+    forearm = np.zeros((H, W), bool)
+    forearm[18:H, 20:34] = True  # from the handle down to the border, at 450 mm (nearer the camera)
+    depth[forearm] = 450
+    cup = np.zeros((H, W), bool)
+    cup[22:30, 34:42] = True  # just under the fingers, touching the forearm's right edge
+    depth[cup] = 610
+    bg = np.full((H, W), 1000, np.uint16)
+    cfg = MaskConfig(exo_dilate_px=1, seed_radius_m=0.02, human_dilate_px=0, grip_radius_m=0.1, grip_tol_mm=30)
+    rgb = np.zeros((H, W, 3), np.uint8)
+    unprotected = HumanMasker(bg, FX, cfg)(rgb, depth, exo, handle, exo_depth)
+    assert unprotected.human[cup].all()  # without the grip zone the cup goes with the arm
+    m = HumanMasker(bg, FX, cfg)(rgb, depth, exo, handle, exo_depth, grip_mask=fingers)
+    assert m.human[forearm].all()
+    assert not m.human[cup].any()
+    assert m.human[fingers].all()
+
+
+def test_visible_exoskeleton_excludes_what_is_in_front() -> None:
+    exo = np.zeros((H, W), bool)
+    exo[20:30, 10:50] = True
+    exo_depth = np.where(exo, 0.8, 0.0).astype(np.float32)
+    depth = np.full((H, W), 800, np.uint16)
+    depth[22:28, 30:34] = 500  # a cup in front of the exoskeleton
+    depth[:, 0:5] = 0
+    vis = visible_exoskeleton(exo, exo_depth, depth, 2, 15, 0.01)
+    assert not vis[22:28, 30:34].any()
+    assert vis[20:30, 10:30].all() and vis[18, 20] and not vis[16, 20]  # grown by 2 px
+
+
+def test_background_prefers_the_far_surface_and_the_reference() -> None:
+    """An arm covering a pixel in most samples is still not taken for background."""
+    samples = [np.full((1, 3), 1000, np.uint16) for _ in range(10)]
+    for s in samples[:8]:
+        s[0, 0] = 600  # arm present in 8 of 10 frames
+    for s in samples:
+        s[0, 1] = 600  # arm present in every frame: only the reference knows what is behind
+    ref = np.array([[0, 1200, 0]], np.uint16)
+    bg = static_background_depth(samples, None, ref, quantile=0.9)
+    assert bg.tolist() == [[1000, 1200, 1000]]
+    assert static_background_depth(samples, None, None, quantile=0.5).tolist() == [[600, 600, 1000]]
+
+
+def test_median_nonzero_even_odd_and_empty() -> None:
+    st = np.array([[[1, 0, 0]], [[3, 5, 0]], [[0, 7, 0]], [[10, 0, 0]]], np.uint16)
+    assert median_nonzero(st).tolist() == [[3, 6, 0]]  # (1, 3, 10) -> 3; (5, 7) -> 6; none -> 0

@@ -118,3 +118,18 @@ def test_refiners() -> None:
         make_refiner("controlnet")
     with pytest.raises(InputError):
         make_refiner("bogus")
+
+
+def test_temporal_depth_filter_averages_static_keeps_invalid_and_follows_changes() -> None:
+    from stages.depth_adapt import TemporalDepthFilter
+
+    rng = np.random.default_rng(0)
+    f = TemporalDepthFilter(1, 3, max_frames=16, sigma_per_m2=0.003)
+    outs = []
+    for t in range(16):
+        d = np.array([[1000 + rng.normal(0, 3), 0 if t % 2 else 1000, 1000 if t < 8 else 600]])
+        outs.append(f(np.round(d).astype(np.uint16)))
+    # static pixel: the average of 16 readings is within ~1 mm of the truth (a reading is ~3 mm off)
+    assert abs(int(outs[-1][0, 0]) - 1000) <= 2
+    assert [int(o[0, 1]) for o in outs[:4]] == [1000, 0, 1000, 0]  # invalid stays invalid
+    assert int(outs[8][0, 2]) == 600  # the surface moved: restart, no smearing between 1000 and 600

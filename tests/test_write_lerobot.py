@@ -66,18 +66,19 @@ def test_episode_to_write_applies_frame_keep() -> None:
     np.testing.assert_array_equal(floor.rgb, ing.rgb)
 
 
-@pytest.mark.parametrize("arms", [("left",), ("left", "right")])
-def test_round_trip_every_frame(tmp_path: Path, arms: tuple[str, ...]) -> None:
-    episodes = _episodes(arms)
+@pytest.mark.parametrize(("arms", "lengths"), [(("left",), (12, 9)), (("left", "right"), (8, 2, 11))])
+def test_round_trip_every_frame(tmp_path: Path, arms: tuple[str, ...], lengths: tuple[int, ...]) -> None:
+    """Every frame at its own index; a two-frame episode in the middle (HEVC B-frames broke that)."""
+    episodes = _episodes(arms, lengths)
     # Readings beyond the exact range must come back invalid, not as a false 4 m surface.
     episodes[1].depth_mm = episodes[1].depth_mm.copy()
     episodes[1].depth_mm[:, 5, 5] = 6000
     root = tmp_path / "ds"
     summary = write_dataset(root, episodes, repo_id="local/test", fps=10, arms=list(arms), airexo_meta=_meta(arms))
-    assert summary.frames == 21 and summary.episodes[1].depth_px_beyond_range == 9
+    assert summary.frames == sum(lengths) and summary.episodes[1].depth_px_beyond_range == lengths[1]
 
     ds = _load(root)
-    assert ds.num_episodes == 2 and len(ds) == 21 and ds.fps == 10
+    assert ds.num_episodes == len(lengths) and len(ds) == sum(lengths) and ds.fps == 10
     idx = 0
     for k, ep in enumerate(episodes):
         expected_action = next_state_actions(ep.state)
@@ -184,6 +185,12 @@ def test_silent_drop_caught_by_length_check(tmp_path: Path, monkeypatch: pytest.
     monkeypatch.setattr(StreamingVideoEncoder, "feed_frame", silent_drop)
     (ep,) = _episodes(lengths=(10,))
     with pytest.raises(RuntimeError, match="video holds"):
+        write_dataset(tmp_path / "ds", [ep], repo_id="local/test", fps=10, arms=["left"], airexo_meta=_meta())
+
+
+def test_one_frame_episode_is_refused(tmp_path: Path) -> None:
+    (ep,) = _episodes(lengths=(1,))
+    with pytest.raises(ValueError, match="at least 2"):
         write_dataset(tmp_path / "ds", [ep], repo_id="local/test", fps=10, arms=["left"], airexo_meta=_meta())
 
 
