@@ -6,7 +6,7 @@ means a trivial cue separates them (Lopez-Paz & Oquab, "Revisiting classifier tw
 Choices, and why:
 
 * **Classifier**: L2-regularised logistic regression on standardised features *and their squares*
-  (so a change in spread, not only in mean, is detectable), fitted with L-BFGS. Convex, so
+  (so a change in spread, not only in mean, is detectable), fitted by Newton's method. Convex, so
   deterministic and free of training-schedule knobs; cheap on two CPU cores; no scikit-learn needed.
 * **Held-out split by episode**: frames of one episode are near-duplicates, so a random frame split
   would let the classifier recognise an *episode* it saw in training and score above 0.5 even for
@@ -25,11 +25,12 @@ Choices, and why:
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize
 from scipy.stats import binomtest
 
 MIN_PER_SIDE = 8
@@ -69,22 +70,63 @@ def _expand(x: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
     return np.concatenate([z, z * z - 1.0], axis=1)
 
 
-def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float) -> np.ndarray:
-    """Weights ``w`` (last entry = bias) minimising mean log-loss + ``l2 * |w[:-1]|^2``."""
-    xb = np.concatenate([x, np.ones((x.shape[0], 1))], axis=1)
-    sign = 2.0 * y - 1.0
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run with ``n`` torch intra-op threads (restored afterwards).
 
-    def loss(w: np.ndarray) -> tuple[float, np.ndarray]:
-        m = sign * (xb @ w)
-        # log(1 + exp(-m)) computed stably.
-        value = np.logaddexp(0.0, -m).mean() + l2 * float(w[:-1] @ w[:-1])
-        p = 0.5 * (1.0 - np.tanh(0.5 * m))  # = sigmoid(-m), stable for large |m|
-        grad = -(xb.T @ (sign * p)) / xb.shape[0]
-        grad[:-1] += 2.0 * l2 * w[:-1]
-        return value, grad
+    Our matrices and frames are small: on a loaded two-core machine extra threads only contend
+    (measured: multi-threaded BLAS made a 480x220 logistic fit 10x slower, LeRobot's per-frame
+    depth dequantisation 5x slower).
+    """
+    import torch
 
-    res = minimize(loss, np.zeros(xb.shape[1]), jac=True, method="L-BFGS-B", options={"maxiter": 500})
-    return res.x
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int = 50) -> np.ndarray:
+    """Weights ``w`` (last entry = bias) minimising mean log-loss + ``l2 * |w[:-1]|^2``.
+
+    Damped Newton (the problem is small and strictly convex: a handful of iterations reach the
+    optimum, deterministically). Runs in torch with one thread, see ``torch_threads``.
+    """
+    import torch
+
+    with torch_threads(1):
+        xb = torch.from_numpy(np.concatenate([x, np.ones((x.shape[0], 1))], axis=1))
+        yt = torch.from_numpy(np.asarray(y, dtype=np.float64))
+        n, d = xb.shape
+        reg = torch.full((d,), 2.0 * l2, dtype=torch.float64)
+        reg[-1] = 0.0  # the bias is not shrunk
+
+        def loss(w: torch.Tensor) -> torch.Tensor:
+            margin = (2.0 * yt - 1.0) * (xb @ w)
+            return torch.nn.functional.softplus(-margin).mean() + l2 * (w[:-1] @ w[:-1])
+
+        w = torch.zeros(d, dtype=torch.float64)
+        f = loss(w)
+        for _ in range(max_iter):
+            p = torch.sigmoid(xb @ w)
+            grad = xb.T @ (p - yt) / n + reg * w
+            hess = (xb.T * (p * (1.0 - p))) @ xb / n + torch.diag(reg) + 1e-10 * torch.eye(d, dtype=torch.float64)
+            step = torch.linalg.solve(hess, grad)
+            decrease = float(grad @ step)
+            t = 1.0
+            while True:  # backtracking: full Newton steps can overshoot when classes separate
+                w_new = w - t * step
+                f_new = loss(w_new)
+                if float(f_new) <= float(f) - 1e-4 * t * decrease or t < 1e-6:
+                    break
+                t *= 0.5
+            converged = float(f) - float(f_new) < 1e-10
+            w, f = w_new, f_new
+            if converged:
+                break
+        return w.numpy()
 
 
 def _folds(groups: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:

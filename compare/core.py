@@ -13,7 +13,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from compare.c2st import c2st
+from compare.c2st import c2st, torch_threads
 from compare.distances import dimension_distance, feature_distances
 from compare.images import (
     DepthAccumulator,
@@ -255,10 +255,11 @@ def compare_datasets(a: Any, b: Any, out_dir: str | Path, *, max_frames: int = 4
         if box is not None:
             top = min(top, float(box.hi[2]) * 1000.0 * 1.2)
         hist_a[ka] = hist_b[kb] = (0.0, top)
-    frames_a = scan_frames(da, sample_rows(da, max_frames), [k for k, _ in rgb_pairs], [k for k, _ in depth_pairs],
-                           box, hist_a)
-    frames_b = scan_frames(db, sample_rows(db, max_frames), [k for _, k in rgb_pairs], [k for _, k in depth_pairs],
-                           box, hist_b)
+    with torch_threads(1):
+        frames_a = scan_frames(da, sample_rows(da, max_frames), [k for k, _ in rgb_pairs],
+                               [k for k, _ in depth_pairs], box, hist_a)
+        frames_b = scan_frames(db, sample_rows(db, max_frames), [k for _, k in rgb_pairs],
+                               [k for _, k in depth_pairs], box, hist_b)
     groups_a = da.episode_index[frames_a.rows]
     groups_b = db.episode_index[frames_b.rows]
 

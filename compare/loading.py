@@ -12,6 +12,7 @@ not re-implement any of it. Memory stays bounded because
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -194,15 +195,21 @@ def open_dataset(source: Any, *, label: str | None = None, max_episodes: int | N
         else:
             raise InputError("no such dataset folder (and not a hub repo id 'owner/name')", file=spec)
         try:
-            meta = LeRobotDatasetMetadata(repo_id, root=root)
+            if root is not None:  # info.json is enough to count episodes; LeRobotDataset reads the rest once
+                total = int(json.loads((root / "meta" / "info.json").read_text())["total_episodes"])
+            else:  # fetches only meta/ from the hub, so the episode subset is known before any download
+                total = int(LeRobotDatasetMetadata(repo_id).total_episodes)
         except Exception as exc:  # the hub client raises many types; one clear line is what the user needs
             raise InputError(f"cannot read dataset metadata ({type(exc).__name__}: {exc})", file=spec) from exc
-        all_eps = list(range(int(meta.total_episodes)))
+        all_eps = list(range(total))
         picked = [all_eps[i] for i in evenly_spaced(len(all_eps), max_episodes)]
         episodes = picked
         # return_uint8: RGB frames stay uint8 (4x less memory than float); depth comes back in mm.
-        ds = LeRobotDataset(repo_id, root=root, episodes=None if picked == all_eps else picked,
-                            return_uint8=True, depth_output_unit="mm")
+        try:
+            ds = LeRobotDataset(repo_id, root=root, episodes=None if picked == all_eps else picked,
+                                return_uint8=True, depth_output_unit="mm")
+        except (FileNotFoundError, ValueError, KeyError) as exc:
+            raise InputError(f"cannot open dataset ({type(exc).__name__}: {exc})", file=spec) from exc
     table = ds.hf_dataset.data
     n = int(table.num_rows)
     episode_index = _column(table, "episode_index", n)[:, 0].astype(np.int64)

@@ -13,6 +13,7 @@ from typing import Any
 import cv2
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.ticker import NullFormatter
 
 COLOR_A = "#1f77b4"
 COLOR_B = "#ff7f0e"
@@ -47,11 +48,14 @@ def _overlay_hist(ax: Any, x: np.ndarray, y: np.ndarray, labels: tuple[str, str]
     for data, color, label in ((x, COLOR_A, labels[0]), (y, COLOR_B, labels[1])):
         data = data[np.isfinite(data)]
         if data.size:
-            ax.hist(np.clip(data, bins[0], bins[-1]), bins=bins, density=True, histtype="stepfilled", alpha=0.35,
-                    color=color, label=label)
-            ax.hist(np.clip(data, bins[0], bins[-1]), bins=bins, density=True, histtype="step", color=color)
+            # Bar height = fraction of samples (not density): on log bins a density would shrink wide bins.
+            clipped = np.clip(data, bins[0], bins[-1])
+            weights = np.full(data.size, 1.0 / data.size)
+            ax.hist(clipped, bins=bins, weights=weights, histtype="stepfilled", alpha=0.35, color=color, label=label)
+            ax.hist(clipped, bins=bins, weights=weights, histtype="step", color=color)
     if log:
         ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(NullFormatter())  # minor labels overlap on short decades
     ax.tick_params(labelsize=7)
 
 
@@ -144,12 +148,16 @@ def gripper_figure(ga: np.ndarray, gb: np.ndarray, events: dict[str, Any], label
     ax.set_xlabel("gripper width (dotted: close/open thresholds)", fontsize=8)
     ax.legend(fontsize=7)
     ax = fig.add_subplot(1, 2, 2)
-    ea = np.asarray(events["a"]["close_per_episode"]) + np.asarray(events["a"]["open_per_episode"])
-    eb = np.asarray(events["b"]["close_per_episode"]) + np.asarray(events["b"]["open_per_episode"])
+    ea = np.asarray(events["a"]["close_per_episode"], int) + np.asarray(events["a"]["open_per_episode"], int)
+    eb = np.asarray(events["b"]["close_per_episode"], int) + np.asarray(events["b"]["open_per_episode"], int)
     top = int(max(ea.max(initial=0), eb.max(initial=0)))
-    bins = np.arange(-0.5, top + 1.5)
-    ax.hist([ea, eb], bins=bins, density=True, color=[COLOR_A, COLOR_B], label=list(labels))
+    for k, (e, color, label) in enumerate(((ea, COLOR_A, labels[0]), (eb, COLOR_B, labels[1]))):
+        if e.size:
+            ax.bar(np.arange(top + 1) + (k - 0.5) * 0.4, np.bincount(e, minlength=top + 1) / e.size, 0.4,
+                   color=color, label=label)
+    ax.set_xticks(range(top + 1))
     ax.set_xlabel("gripper events (open + close) per episode", fontsize=8)
+    ax.set_ylabel("fraction of episodes", fontsize=8)
     fig.tight_layout()
     return _save(fig, path)
 

@@ -131,15 +131,18 @@ def _section_gap(result: dict[str, Any], out_dir: Path, fig_dir: Path) -> list[s
         res = result["c2st"][name]
         text, cls = verdict(res)
         ci = res.get("ci95")
-        rows.append([name, what, res.get("accuracy"), f"[{_num(ci[0])}, {_num(ci[1])}]" if ci else "–",
-                     res.get("n_test"), res.get("p_value"), text])
+        n_txt = f"{res['n_test']} ({res['n_effective']:.0f})" if res.get("n_test") else "–"
+        rows.append([name, what, res.get("accuracy"), f"[{_num(ci[0])}, {_num(ci[1])}]" if ci else "–", n_txt,
+                     res.get("p_value"), text])
         classes.append(cls)
     out = ["<h2>Domain gap (classifier two-sample test)</h2>",
            "<p class='note'>A logistic-regression classifier on cheap per-frame features (and their squares) is "
            "trained to tell A's samples from B's and scored on episodes it did not see (cross-fitted, classes "
            "balanced). Held-out accuracy 0.5 = the classifier cannot tell them apart; 1.0 = trivially separable. "
-           "Interval: Wilson 95 %; frames of one episode are correlated, so it is optimistic.</p>",
-           _table(["modality", "samples", "accuracy", "95 % CI", "n held-out", "p (acc > 0.5)", "verdict"], rows,
+           "Interval: Wilson 95 % on the effective number of samples (frames of one episode are correlated, "
+           "so n is shrunk by the design effect); with few episodes it is wide, and an accuracy below 0.5 is "
+           "chance, not a negative gap.</p>",
+           _table(["modality", "samples", "accuracy", "95 % CI", "n held-out (effective)", "p (acc > 0.5)", "verdict"], rows,
                   classes)]
     if any(result["c2st"][k].get("accuracy") is not None for k in result["c2st"]):
         out.append(_img(plots.c2st_figure(result["c2st"], fig_dir / "c2st.png"), out_dir, "c2st"))
@@ -299,9 +302,10 @@ def _section_images(result: dict[str, Any], frames_a: Any, frames_b: Any, labels
         out.append(f"<h3>{_e(title)}</h3>")
         sa, sb = cam["stats_a"], cam["stats_b"]
         rows = [["resolution (h, w)", str(sa["resolution_hw"]), str(sb["resolution_hw"]), None]]
-        for key, name in (("brightness", "brightness"), ("sharpness_laplacian_var", "sharpness"),
-                          ("saturation", "saturation")):
-            rows.append([key.replace("_", " "), sa[key].get("median"), sb[key].get("median"),
+        for key, name, title in (("brightness", "brightness", "brightness (0-255)"),
+                                 ("sharpness_laplacian_var", "sharpness", "sharpness (Laplacian variance)"),
+                                 ("saturation", "saturation", "saturation (0-255)")):
+            rows.append([title, sa[key].get("median"), sb[key].get("median"),
                          cam["distances"][name]["w1_norm"]])
         rows.append(["mean R, G, B", ", ".join(f"{v:.0f}" for v in sa["channel_mean"]),
                      ", ".join(f"{v:.0f}" for v in sb["channel_mean"]), None])

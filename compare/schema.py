@@ -31,7 +31,7 @@ def units_of(ft: dict, key: str) -> dict[str, int]:
     counts: dict[str, int] = {}
     for name in feature_names(ft, key):
         m = _UNIT_RE.search(name)
-        unit = UNIT_SUFFIXES[m.group(1).lower()] if m else "?"
+        unit = UNIT_SUFFIXES[m.group(1).lower()] if m else "none"  # e.g. rot6d entries are unitless
         counts[unit] = counts.get(unit, 0) + 1
     return counts
 

@@ -104,8 +104,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--segmenter", default="none")
     parser.add_argument("--refine", default="harmonise")
     parser.add_argument("--depth-fill", default="temporal", choices=("temporal", "reference"))
+    parser.add_argument("--denoise-depth", action="store_true", help="temporal depth denoising of the static scene")
     args = parser.parse_args(argv)
-    cfg = VisualConfig(segmenter=args.segmenter, refine=args.refine, depth_fill=args.depth_fill)
+    from stages.depth_adapt import DepthConfig
+
+    cfg = VisualConfig(segmenter=args.segmenter, refine=args.refine, depth_fill=args.depth_fill,
+                       depth=DepthConfig(denoise=args.denoise_depth))
     report = run(args.dataset_dir, args.out, args.episodes, cfg)
     ms, cpu = report["ms_per_frame"], report["cpu_ms_per_frame"]
     print("per-stage wall ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in ms.items()))

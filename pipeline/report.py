@@ -68,7 +68,8 @@ class RunReport:
         out: dict[str, int] = {}
         for e in self.episodes:
             for reason, n in e.drops.items():
-                out[reason] = out.get(reason, 0) + int(n)
+                if n:
+                    out[reason] = out.get(reason, 0) + int(n)
             if e.kept:
                 lost = e.frames_ingested - e.frames_out
                 if lost:

@@ -26,16 +26,16 @@ SKIN_RGB = (0.86, 0.66, 0.54)
 HAND_RGB = (0.89, 0.69, 0.57)
 SLEEVE_RGB = (0.16, 0.22, 0.36)
 
-HAND_RADII_M = (0.05, 0.026, 0.046)  # along the hand (fingers), palm thickness, across the palm
+HAND_RADII_M = (0.055, 0.034, 0.048)  # along the hand (fingers), palm thickness, across the palm
 FOREARM_LENGTH_M = 0.25
-FOREARM_RADIUS_M = 0.034
-WRIST_OFFSET_M = 0.07  # handle centre -> wrist, along the forearm
+FOREARM_RADIUS_M = 0.031
+WRIST_OFFSET_M = 0.075  # handle centre -> wrist, along the forearm
 UPPER_ARM_LENGTH_M = 0.3  # long enough to leave the image; the shoulder itself is never seen
-UPPER_ARM_RADIUS_M = 0.048
+UPPER_ARM_RADIUS_M = 0.043
 FOREARM_TILT = 0.35
 """How much of the shoulder direction's component along the handle axis the forearm keeps (wrist flexion)."""
 
-SHOULDER_WORLD_M = {"left": np.array([-0.3, -0.6, 0.25]), "right": np.array([0.3, -0.6, 0.25])}
+SHOULDER_WORLD_M = {"left": np.array([-0.38, -0.62, 0.3]), "right": np.array([0.38, -0.62, 0.3])}
 """The operator stands at the camera side of the table, shoulders a little below and beside the camera."""
 
 
@@ -72,7 +72,8 @@ def human_arm_poses(arm: str, T_world_link7: np.ndarray) -> dict[str, np.ndarray
         d = (to_shoulder - along) + FOREARM_TILT * along
         d /= np.linalg.norm(d)
         # Hand: x along the fingers (away from the operator), z along the handle; palm on the operator side.
-        out[f"{arm}_hand"][i] = shapes.frame_from_z(centre + 0.012 * d, axis, -d)
+        # Fist centred just beyond the handle (fingers wrap its far side), so it shows past the forearm.
+        out[f"{arm}_hand"][i] = shapes.frame_from_z(centre - 0.01 * d, axis, -d)
         wrist = centre + WRIST_OFFSET_M * d
         elbow = wrist + FOREARM_LENGTH_M * d
         out[f"{arm}_forearm"][i] = shapes.frame_from_z(wrist, d, axis)

@@ -111,18 +111,31 @@ class TemporalDepthFilter:
         self.max_frames = float(max_frames)
         self.sigma_per_m2 = float(sigma_per_m2)
 
-    def __call__(self, depth_mm: np.ndarray) -> np.ndarray:
+    def update(self, depth_mm: np.ndarray, where: np.ndarray | None = None) -> None:
+        """Fold in the valid readings (only at ``where`` if given)."""
         d = depth_mm.astype(np.float32)
         valid = d > 0
-        z_m = self._mean * 1e-3
-        limit = 3.0 * self.sigma_per_m2 * 1000.0 * z_m * z_m + 2.0
-        agree = valid & (self._count > 0) & (np.abs(d - self._mean) <= limit)
+        if where is not None:
+            valid &= where
+        diff = d - self._mean
+        limit = self._mean * self._mean * (3.0e-3 * self.sigma_per_m2) + 2.0  # 3 sigma(z) + 2 mm, z in mm
+        agree = valid & (self._count > 0) & (np.abs(diff) <= limit)
         restart = valid & ~agree
-        self._count = np.where(agree, np.minimum(self._count + 1.0, self.max_frames), self._count)
-        self._count[restart] = 1.0
-        self._mean = np.where(agree, self._mean + (d - self._mean) / self._count, self._mean)
-        self._mean[restart] = d[restart]
-        return np.where(valid, np.round(self._mean), 0).astype(np.uint16)
+        count = np.where(agree, np.minimum(self._count + 1.0, self.max_frames), np.where(restart, 1.0, self._count))
+        # mean += diff / count where agreeing, mean = d where restarting (weight 1), else unchanged
+        weight = np.where(valid, 1.0 / np.maximum(count, 1.0), 0.0).astype(np.float32)
+        self._mean += diff * weight
+        self._count = count.astype(np.float32)
+
+    @property
+    def mean_mm(self) -> np.ndarray:
+        """The current averages as uint16 mm (0 where nothing was seen)."""
+        return np.round(self._mean).astype(np.uint16)
+
+    def __call__(self, depth_mm: np.ndarray) -> np.ndarray:
+        """Fold in a frame and return it denoised (invalid pixels stay 0)."""
+        self.update(depth_mm)
+        return np.where(depth_mm > 0, np.round(self._mean), 0).astype(np.uint16)
 
 
 def robot_in_front(robot_depth_m: np.ndarray, scene_depth_mm: np.ndarray, margin_mm: float) -> np.ndarray:

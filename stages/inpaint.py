@@ -55,6 +55,9 @@ class InpaintConfig:
     observe_margin_px: pixels this close to the mask are not learned as background (their colour
         mixes hand and scene on real cameras, which would leave a halo).
     spatial: OpenCV method for never-seen pixels, ``telea`` or ``ns``; spatial_radius_px its radius.
+    average_depth_frames: the background *depth* behind the human is the running average of up to
+        this many agreeing observations (restarted when the surface changes), not the last single
+        noisy reading: a filled pixel is an estimate, so it should be the best one (0 = last reading).
     """
 
     depth_tol_mm: float = 20.0
@@ -62,6 +65,7 @@ class InpaintConfig:
     observe_margin_px: int = 2
     spatial: Literal["telea", "ns"] = "telea"
     spatial_radius_px: int = 3
+    average_depth_frames: int = 16
 
 
 @dataclass
@@ -132,6 +136,11 @@ class TemporalInpainter:
         self._no_depth = np.zeros((height, width), dtype=np.uint16)
         self._spatial_rgb = np.zeros((height, width, 3), dtype=np.uint8)
         self._spatial_done = np.zeros((height, width), dtype=bool)
+        self._depth_avg = None
+        if self.config.average_depth_frames > 1:
+            from stages.depth_adapt import TemporalDepthFilter
+
+            self._depth_avg = TemporalDepthFilter(height, width, self.config.average_depth_frames)
 
     def _candidates(self) -> list[tuple[FillSource, np.ndarray, np.ndarray, np.ndarray]]:
         out = [(FillSource.PAST, self._past_rgb, self._past_depth, self._past_seen)]
@@ -150,7 +159,11 @@ class TemporalInpainter:
         mask = np.ascontiguousarray(mask, dtype=bool)
         visible = visible_for_learning(mask, cfg.observe_margin_px)
         copy_where(self._past_rgb, rgb, visible)
-        copy_where(self._past_depth, depth_mm, visible)
+        if self._depth_avg is not None:
+            self._depth_avg.update(depth_mm, visible)
+            self._past_depth = self._depth_avg.mean_mm
+        else:
+            copy_where(self._past_depth, depth_mm, visible)
         self._past_seen |= visible
 
         out_rgb = rgb.copy()
@@ -204,3 +217,64 @@ def spatial_inpaint(rgb: np.ndarray, holes: np.ndarray, method: str = "telea", r
     out = rgb.copy()
     out[y0:y1, x0:x1] = cv2.inpaint(roi, roi_mask, radius_px, flag)
     return out
+
+
+class TorchScriptInpainter:
+    """A learned video inpainter (ProPainter-style, exported to TorchScript) from a **local** file.
+
+    The module is called as ``model(frames, masks) -> frames`` with ``frames`` (T, 3, H, W) float in
+    [0, 1] and ``masks`` (T, 1, H, W) float (1 = fill), on a sliding window of the last ``window``
+    frames (bounded memory); the last output frame's masked pixels are used. Learned inpainters give
+    no depth, so depth (and the source map) come from the temporal inpainter run alongside.
+    """
+
+    def __init__(self, path: str, temporal: TemporalInpainter, window: int = 5, device: str = "cpu") -> None:
+        from collections import deque
+        from pathlib import Path
+
+        import torch
+
+        from schemas.errors import InputError
+
+        if not Path(path).is_file():
+            raise InputError("inpainter weights not found", file=Path(path))
+        self._torch = torch
+        self.model = torch.jit.load(path, map_location=device).eval()
+        self.device = device
+        self.temporal = temporal
+        self._window: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=max(1, int(window)))
+
+    def __call__(self, rgb: np.ndarray, depth_mm: np.ndarray, mask: np.ndarray) -> InpaintResult:
+        torch = self._torch
+        base = self.temporal(rgb, depth_mm, mask)
+        self._window.append((np.asarray(rgb, dtype=np.uint8), np.asarray(mask, dtype=bool)))
+        if not mask.any():
+            return base
+        frames = torch.from_numpy(np.stack([f for f, _ in self._window])).permute(0, 3, 1, 2).float() / 255.0
+        masks = torch.from_numpy(np.stack([m for _, m in self._window]).astype(np.float32))[:, None]
+        with torch.no_grad():
+            out = self.model(frames.to(self.device), masks.to(self.device))[-1]
+        out_rgb = (out.clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
+        rgb_out = base.rgb.copy()
+        copy_where(rgb_out, np.ascontiguousarray(out_rgb), np.ascontiguousarray(mask))
+        return InpaintResult(rgb_out, base.depth_mm, base.source)
+
+
+def make_inpainter(
+    spec: str,
+    height: int,
+    width: int,
+    config: InpaintConfig | None = None,
+    first_seen: FirstSeen | None = None,
+    reference_rgb: np.ndarray | None = None,
+    reference_depth_mm: np.ndarray | None = None,
+) -> Inpainter:
+    """``temporal`` (default) or ``torchscript:<path>`` (a learned inpainter; depth still temporal)."""
+    from schemas.errors import InputError
+
+    temporal = TemporalInpainter(height, width, config, first_seen, reference_rgb, reference_depth_mm)
+    if spec in ("", "temporal"):
+        return temporal
+    if spec.startswith("torchscript:"):
+        return TorchScriptInpainter(spec.split(":", 1)[1], temporal)
+    raise InputError(f"unknown inpainter {spec!r}; expected 'temporal' or 'torchscript:<path>'")

@@ -135,21 +135,43 @@ def components_touching(candidates: np.ndarray, seeds: np.ndarray, min_px: int =
     return keep[labels]
 
 
+def bbox(mask: np.ndarray, pad: int = 0) -> tuple[slice, slice] | None:
+    """Row/column slices of the mask's bounding box grown by ``pad`` (None for an empty mask)."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    h, w = mask.shape
+    return (
+        slice(max(0, rows[0] - pad), min(h, rows[-1] + pad + 1)),
+        slice(max(0, cols[0] - pad), min(w, cols[-1] + pad + 1)),
+    )
+
+
+def _radius_px(fx: float, radius_m: float, parts_mask: np.ndarray, depth_m: np.ndarray) -> int:
+    """``radius_m`` in pixels at the parts' mean depth (mean, not median: a tenth of the cost, same use)."""
+    z = float(depth_m[parts_mask].mean())
+    return int(round(fx * radius_m / max(z, 1e-3)))
+
+
 def seed_region(seed_parts_mask: np.ndarray, seed_depth_m: np.ndarray, fx: float, radius_m: float) -> np.ndarray:
     """Pixels within ``radius_m`` (metric, at the handle's depth) of the rendered seed parts (the handles).
 
-    The radius in pixels is ``fx * radius_m / z`` with ``z`` the median depth of the handle pixels,
+    The radius in pixels is ``fx * radius_m / z`` with ``z`` the mean depth of the handle pixels,
     so a handle far from the camera gets a proportionally smaller search region.
     """
+    out = np.zeros(seed_parts_mask.shape, dtype=bool)
     if not seed_parts_mask.any():
-        return np.zeros(seed_parts_mask.shape, dtype=bool)
-    z = float(np.median(seed_depth_m[seed_parts_mask]))
-    px = int(round(fx * radius_m / max(z, 1e-3)))
+        return out
+    px = _radius_px(fx, radius_m, seed_parts_mask, seed_depth_m)
     if px <= 0:
         return seed_parts_mask.astype(bool, copy=True)
+    box = bbox(seed_parts_mask, px)
+    assert box is not None
     # a square search region: separable, so ~20x faster than a 70-px ellipse, and a hand fits either way
     kernel = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
-    return cv2.dilate(seed_parts_mask.astype(np.uint8), kernel).astype(bool)
+    out[box] = cv2.dilate(seed_parts_mask[box].view(np.uint8), kernel).astype(bool)
+    return out
 
 
 def grip_zone(
@@ -157,17 +179,20 @@ def grip_zone(
 ) -> np.ndarray:
     """Recorded pixels near the rendered gripper fingers in 3-D: image distance below ``radius_m`` (at the
     fingers' depth) and depth between the nearest and farthest finger depth around, +- ``tol_mm``."""
+    out = np.zeros(grip_mask.shape, dtype=bool)
     if not grip_mask.any():
-        return np.zeros(grip_mask.shape, dtype=bool)
-    finger_mm = np.zeros(grip_mask.shape, dtype=np.uint16)
-    np.copyto(finger_mm, (exo_depth_m * 1000.0).astype(np.uint16), where=grip_mask)
-    z = float(np.median(finger_mm[grip_mask]))
-    px = max(1, int(round(fx * radius_m * 1000.0 / max(z, 10.0))))
+        return out
+    px = max(1, _radius_px(fx, radius_m, grip_mask, exo_depth_m))
+    box = bbox(grip_mask, px)  # everything below runs on the fingers' neighbourhood only
+    assert box is not None
+    g = grip_mask[box]
+    finger_mm = np.where(g, exo_depth_m[box] * 1000.0, 0).astype(np.uint16)
     kernel = np.ones((2 * px + 1, 2 * px + 1), np.uint8)  # square: separable, fast
     far = cv2.dilate(finger_mm, kernel)
-    near = cv2.erode(np.where(grip_mask, finger_mm, np.uint16(65535)), kernel)
-    d = depth_mm.astype(np.int32)
-    return (far > 0) & (d > 0) & (d >= near.astype(np.int32) - tol_mm) & (d <= far.astype(np.int32) + tol_mm)
+    near = cv2.erode(np.where(g, finger_mm, np.uint16(65535)), kernel)
+    d = depth_mm[box].astype(np.int32)
+    out[box] = (far > 0) & (d > 0) & (d >= near.astype(np.int32) - tol_mm) & (d <= far.astype(np.int32) + tol_mm)
+    return out
 
 
 def visible_exoskeleton(

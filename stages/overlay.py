@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from stages.depth_adapt import robot_in_front
+from stages.masks import bbox
 
 
 @dataclass(frozen=True)
@@ -25,19 +26,6 @@ class OverlayConfig:
 
     z_margin_mm: float = 5.0
     feather_px: int = 1
-
-
-def bbox(mask: np.ndarray, pad: int = 0) -> tuple[slice, slice] | None:
-    """Row/column slices of the mask's bounding box grown by ``pad`` (None for an empty mask)."""
-    rows = np.flatnonzero(mask.any(axis=1))
-    if rows.size == 0:
-        return None
-    cols = np.flatnonzero(mask.any(axis=0))
-    h, w = mask.shape
-    return (
-        slice(max(0, rows[0] - pad), min(h, rows[-1] + pad + 1)),
-        slice(max(0, cols[0] - pad), min(w, cols[-1] + pad + 1)),
-    )
 
 
 def feather_alpha(visible: np.ndarray, feather_px: int) -> np.ndarray:

@@ -35,7 +35,7 @@ from stages.depth_adapt import (
     adapt_depth,
     episode_reference_depth,
 )
-from stages.inpaint import FirstSeen, InpaintConfig, TemporalInpainter, visible_for_learning
+from stages.inpaint import FirstSeen, InpaintConfig, make_inpainter, visible_for_learning
 from stages.masks import HumanMasker, MaskConfig, PersonSegmenter, dilate, make_segmenter, static_background_depth
 from stages.overlay import OverlayConfig, composite_visible
 from stages.refine import make_refiner
@@ -52,6 +52,7 @@ class VisualConfig:
     refine: ``harmonise`` (default, classical), ``mask-only`` (flat silhouette), ``none`` (raw render).
     segmenter: ``none`` (geometry only, default: fast and needs nothing), ``mediapipe``,
         ``mediapipe+hands`` (bundled models), ``sam2:<checkpoint>`` (local SAM-2).
+    inpainter: ``temporal`` (default) or ``torchscript:<path>`` (a local learned video inpainter).
     depth_fill: where the depth behind the human comes from: ``temporal`` (the inpainter's per-pixel
         nearest visible frame) or ``reference`` (the paper's rule: first frame + empty workspace).
     background_samples: frames used for the static background depth (bounded memory);
@@ -68,6 +69,7 @@ class VisualConfig:
     depth: DepthConfig = field(default_factory=DepthConfig)
     refine: str = "harmonise"
     segmenter: str = "none"
+    inpainter: str = "temporal"
     depth_fill: Literal["temporal", "reference"] = "temporal"
     background_samples: int = 24
     background_quantile: float = 0.9
@@ -202,8 +204,8 @@ def iter_adapted(
     """Pass B, frame by frame: inpaint, refine, z-test composite, adapt depth."""
     prof = profile or Profile()
     n, h, w = depth_mm.shape
-    inpainter = TemporalInpainter(
-        h, w, config.inpaint, first_seen,
+    inpainter = make_inpainter(
+        config.inpainter, h, w, config.inpaint, first_seen,
         reference.rgb if reference is not None else None,
         reference.depth_mm if reference is not None else None,
     )

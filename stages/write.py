@@ -202,7 +202,8 @@ class LeRobotWriter:
         with contextlib.suppress(Exception):  # libav's mp4 muxer reports every faststart pass at info level
             import av
 
-            av.logging.set_level(av.logging.WARNING)
+            # LeRobot switches back to libav's own stderr logger after each video, so set libav's level.
+            av.logging.set_libav_level(av.logging.WARNING)
         self.root = Path(root)
         self.fps = int(fps)
         self.arms = list(arms)

@@ -173,7 +173,7 @@ def test_ground_truth_matches_recordings(sample_dir: Path) -> None:
             np.testing.assert_allclose(np.interp(ts, t, w), gt["joints"][:, 8 * a + 7], atol=2e-4)
             T = c.T_camera_base @ kin[arm].tcp_pose(q_at)
             np.testing.assert_allclose(T[:, :3, 3], gt["state"][:, 10 * a:10 * a + 3], atol=3e-3)
-            np.testing.assert_allclose(T[:, :2, :].reshape(n, 6), gt["state"][:, 10 * a + 3:10 * a + 9], atol=5e-3)
+            np.testing.assert_allclose(T[:, :2, :3].reshape(n, 6), gt["state"][:, 10 * a + 3:10 * a + 9], atol=5e-3)
     assert wrapped, "no encoder reading wrapped around 0 / 2pi"
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from kinematics.chain import ArmKinematics
 from kinematics.descriptions import resolve_urdf
-from kinematics.mapping import encoders_to_joints, encoders_to_gripper_width
+from kinematics.mapping import encoders_to_gripper_width, encoders_to_joints
 from sample import encoders, timing
 from sample.generate import ARM_JOINTS, TCP_LINK, TCP_OFFSET_M, plan_files
 from sample.ik import FastArmFk, solve_ik
@@ -117,7 +117,7 @@ def test_plans_stay_inside_limits_and_wrap_some_encoders(robot, short: bool) -> 
         for fp in files:
             for slot in fp.slots:
                 t = np.linspace(0.0, slot.plan.duration_s, 400)
-                for arm, motion in slot.plan.arms.items():
+                for motion in slot.plan.arms.values():
                     q = motion.q(t)
                     assert np.all(q > kin.joint_lower_rad + 0.05) and np.all(q < kin.joint_upper_rad - 0.05)
                     w = motion.gripper_width_m(t)

@@ -98,3 +98,42 @@ def test_spatial_inpaint_fills_a_hole_in_a_flat_image() -> None:
     assert np.abs(out[holes].astype(int) - 77).max() <= 3  # Telea dithers by a level or two
     out_ns = spatial_inpaint(img, holes, "ns", 3)
     assert np.abs(out_ns[holes].astype(int) - 77).max() <= 3
+
+
+def test_torchscript_inpainter_backend_runs_a_local_model(tmp_path) -> None:
+    """The learned-inpainter slot: a tiny scripted model (paints the hole mid-grey) from a local file."""
+    import torch
+
+    from stages.inpaint import make_inpainter
+
+    class Grey(torch.nn.Module):
+        def forward(self, frames: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+            return frames * (1 - masks) + 0.5 * masks
+
+    path = tmp_path / "grey.pt"
+    torch.jit.script(Grey()).save(str(path))
+    rgb, depth, mask = _occluded_video()
+    inp = make_inpainter(f"torchscript:{path}", H, W, InpaintConfig(observe_margin_px=0))
+    for t in range(3):
+        res = inp(rgb[t], depth[t], mask[t])
+        assert (res.rgb[mask[t]] == 128).all()
+        assert (res.rgb[~mask[t]] == rgb[t][~mask[t]]).all()
+    assert (res.depth_mm[mask[2]] > 0).any()  # depth still comes from the temporal model
+
+
+def test_unknown_or_missing_backends_are_input_errors(tmp_path) -> None:
+    import pytest
+
+    from schemas.errors import InputError
+    from stages.inpaint import make_inpainter
+    from stages.masks import make_segmenter
+
+    with pytest.raises(InputError):
+        make_inpainter("bogus", H, W)
+    with pytest.raises(InputError):
+        make_inpainter(f"torchscript:{tmp_path / 'missing.pt'}", H, W)
+    with pytest.raises(InputError):
+        make_segmenter("sam2:" + str(tmp_path / "missing.pt"))
+    with pytest.raises(InputError):
+        make_segmenter("bogus")
+    assert make_segmenter("none") is None

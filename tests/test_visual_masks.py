@@ -192,3 +192,34 @@ def test_background_prefers_the_far_surface_and_the_reference() -> None:
 def test_median_nonzero_even_odd_and_empty() -> None:
     st = np.array([[[1, 0, 0]], [[3, 5, 0]], [[0, 7, 0]], [[10, 0, 0]]], np.uint16)
     assert median_nonzero(st).tolist() == [[3, 6, 0]]  # (1, 3, 10) -> 3; (5, 7) -> 6; none -> 0
+
+
+def test_sam2_prompts_spread_over_the_hint() -> None:
+    from stages.masks import Sam2Segmenter
+
+    hint = np.zeros((H, W), bool)
+    hint[10:20, 10:70] = True  # a long forearm
+    pts, box = Sam2Segmenter.prompts(hint, 3)
+    assert box.tolist() == [10, 10, 69, 19]
+    assert all(hint[int(y), int(x)] for x, y in pts)
+    assert np.ptp(pts[:, 0]) > 40  # not three points in one spot
+
+
+def test_mediapipe_segmenter_bundled_models() -> None:
+    import pytest
+
+    from schemas.errors import InputError
+    from stages.masks import MediaPipeSegmenter
+
+    try:
+        seg = MediaPipeSegmenter(hands=True)
+    except InputError as exc:
+        pytest.skip(f"mediapipe not usable here: {exc}")
+    try:
+        rgb = np.zeros((90, 160, 3), np.uint8)
+        prob = seg(rgb, np.zeros((90, 160), bool))
+        assert prob.shape == (90, 160) and prob.dtype == np.float32
+        assert 0.0 <= prob.min() and prob.max() <= 1.0
+        assert prob.mean() < 0.5  # a black frame has no person
+    finally:
+        seg.close()

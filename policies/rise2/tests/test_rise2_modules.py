@@ -163,3 +163,27 @@ def test_config_validation():
     assert cfg.resolved_image_resize_wh == (448, 252) and cfg.resolved_dense_finetune == "lora"
     assert RISE2Config(device="cpu", dense_backbone="resnet18").resolved_image_resize_wh == (640, 360)
     assert cfg.action_delta_indices == list(range(20)) and cfg.observation_delta_indices is None
+
+
+def test_ddim_matches_diffusers_if_installed():
+    diffusers = pytest.importorskip("diffusers")
+    ref = diffusers.DDIMScheduler(
+        num_train_timesteps=100,
+        beta_schedule="squaredcos_cap_v2",
+        clip_sample=True,
+        set_alpha_to_one=True,
+        steps_offset=0,
+        prediction_type="epsilon",
+    )
+    ref.set_timesteps(20)
+    ours = DDIMSchedule(100, "squaredcos_cap_v2", clip_sample=True)
+    assert [int(t) for t in ref.timesteps] == ours.timesteps(20)
+    torch.testing.assert_close(ours.alphas_cumprod.float(), ref.alphas_cumprod.float())
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 8, 4, generator=g)
+    x_ref = x.clone()
+    for t in ours.timesteps(20):
+        eps = torch.randn(2, 8, 4, generator=g) * 0.5 + 0.1 * x
+        x_ref = ref.step(eps, t, x_ref).prev_sample
+        x = ours.step(eps, t, x, 20)
+    torch.testing.assert_close(x, x_ref, rtol=1e-4, atol=1e-5)

@@ -1,0 +1,378 @@
+"""Levenberg-Marquardt refinement: the default optimiser (faster and more exact than Adam on 2 cores).
+
+Same parameters and the same two kinds of evidence as the paper (mask and masked depth), posed as a
+robust least-squares problem and solved to convergence in ~10-20 exact renders instead of
+hundreds of Adam steps:
+
+* **Depth residuals** ``d^ - d`` (metres) on the pixels of the depth mask M^d that the exoskeleton
+  covers in the render, with the tangent-plane depth of ``calibrate.diffrender`` (exact value, exact
+  first-order derivative w.r.t. the hit link's pose).
+* **Silhouette residuals** (pixels): the L2 analogue of the mask difference. For surface samples
+  that project within ``band`` pixels of the rendered outline (and belong to the link drawing that
+  part of it), ``r = SDF_obs(u) - SDF_render(u)`` with SDF the signed distance to a mask's outline
+  (negative inside). The sample moves with its link, and so does the rendered outline near it, so
+  ``SDF_render(u)`` is constant to first order and the derivative is ``grad SDF_obs . du/dtheta``.
+  ``r`` is the local normal offset between rendered and observed outlines: zero exactly when the
+  render matches the observation (no splat-width bias), with a basin as wide as the distance field
+  (tens of pixels), which is what a 20 mm / 2 degree start needs.
+
+Both are weighted robustly (Huber, scales ``depth_sigma_m`` / ``contour_sigma_px``), averaged per
+kind and combined as ``depth + beta * silhouette`` (``beta`` plays the paper's role).
+
+Jacobians: each residual's derivative w.r.t. a twist of its link's pose (6-vector, camera frame)
+is analytic; the twist's derivative w.r.t. the 13 parameters of each arm (translation delta,
+rotation increment, 7 encoder-zero deltas) comes from ``torch.func.jacfwd`` through the
+differentiable FK (``ArmKinematics.link_poses_torch``). The normal equations are accumulated per
+(frame, link) as 6x6 blocks, so a step costs little beyond the ray casting.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from calibrate.diffrender import MIN_COS_INCIDENCE, HardRender
+from calibrate.refine import DTYPE, CalibrationScene, PlayFrame, RefineResult, _level_obs, _LevelObs
+from schemas.calibration import ArmCalibration, Calibration, CameraIntrinsics
+
+N_ARM_PARAMS = 13  # translation delta (3), rotation increment (3), encoder-zero deltas (7)
+
+
+@dataclass(frozen=True)
+class LMOptions:
+    """Knobs of the LM refinement (defaults measured on the sample)."""
+
+    beta: float = 5.0  # silhouette term weight against the depth term
+    depth_sigma_m: float = 0.004  # Huber scale of depth residuals (about the sensor noise at 1 m)
+    contour_sigma_px: float = 0.5  # Huber scale of silhouette residuals
+    levels: tuple[tuple[float, int], ...] = ((0.5, 8), (1.0, 10))  # (image scale, max iterations)
+    point_strides: tuple[int, ...] = (4, 1)  # surface-sample thinning per level
+    band_px: float = 1.5  # samples this close to the rendered outline give silhouette residuals
+    max_contour_points: int = 3000  # per frame (evenly thinned beyond)
+    depth_erode_px: int = 1
+    lambda_init: float = 1e-3
+    min_step: float = 1e-7  # stop when no parameter moves more than this (m or rad)
+    n_threads: int = 2
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    x, y, z = v
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    return cv2.Rodrigues(np.asarray(w, dtype=np.float64).reshape(3, 1))[0]
+
+
+def signed_distance(mask: np.ndarray) -> np.ndarray:
+    """Signed distance (px) to the outline of a binary mask: negative inside, 0 midway between pixel centres."""
+    m = mask.astype(np.uint8)
+    outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    inside = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.where(mask, 0.5 - inside, outside - 0.5).astype(np.float64)
+
+
+def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``img`` at continuous pixel coordinates (integer = pixel centre), clamped."""
+    H, W = img.shape[:2]
+    u = np.clip(u, 0.0, W - 1.000001)
+    v = np.clip(v, 0.0, H - 1.000001)
+    u0, v0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+    a, b = u - u0, v - v0
+    return ((1 - a) * (1 - b) * img[v0, u0] + a * (1 - b) * img[v0, u0 + 1]
+            + (1 - a) * b * img[v0 + 1, u0] + a * b * img[v0 + 1, u0 + 1])
+
+
+@dataclass
+class _FrameObs:
+    sdf: np.ndarray  # (H, W) observed signed distance
+    gx: np.ndarray  # its gradient (central differences)
+    gy: np.ndarray
+    near_ignore: np.ndarray  # (H, W) bool: ignored pixels dilated (silhouette residuals unknown there)
+
+
+def _frame_obs(obs: _LevelObs, f: int) -> _FrameObs:
+    sdf = signed_distance(obs.mask[f])
+    gy, gx = np.gradient(sdf)
+    bad = ~obs.valid[f]
+    bad[:2, :] = bad[-2:, :] = True  # the outline is unknown beyond the image border
+    bad[:, :2] = bad[:, -2:] = True
+    near = cv2.dilate(bad.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    return _FrameObs(sdf=sdf, gx=gx, gy=gy, near_ignore=near)
+
+
+class _State:
+    """Current calibration: per arm T_camera_base (4, 4) and encoder-zero delta (7,) from the initial zeros."""
+
+    def __init__(self, initial: Calibration, arms: list[str]) -> None:
+        self.arms = arms
+        self.T = {a: np.asarray(initial.arms[a].T_camera_base, dtype=np.float64).copy() for a in arms}
+        self.dz = {a: np.zeros(7) for a in arms}
+        self.initial = initial
+
+    def moved(self, step: np.ndarray) -> _State:
+        new = _State.__new__(_State)
+        new.arms, new.initial = self.arms, self.initial
+        new.T, new.dz = {}, {}
+        for i, a in enumerate(self.arms):
+            d = step[i * N_ARM_PARAMS:(i + 1) * N_ARM_PARAMS]
+            T = self.T[a].copy()
+            T[:3, :3] = _exp_so3(d[3:6]) @ T[:3, :3]
+            T[:3, 3] = T[:3, 3] + d[0:3]
+            new.T[a] = T
+            new.dz[a] = self.dz[a] + d[6:13]
+        return new
+
+    def calibration(self) -> Calibration:
+        arms = dict(self.initial.arms)
+        for a in self.arms:
+            cal = self.initial.arms[a]
+            arms[a] = ArmCalibration(T_camera_base=self.T[a].copy(),
+                                     encoder_zero_rad=np.asarray(cal.encoder_zero_rad, np.float64) + self.dz[a],
+                                     joint_sign=cal.joint_sign, gripper=cal.gripper)
+        return Calibration(arms=arms, camera=self.initial.camera)
+
+
+def _slot_poses(scene: CalibrationScene, state: _State, inc: torch.Tensor) -> torch.Tensor:
+    """(F, S, 4, 4) T_camera_link at ``state`` moved by increments ``inc`` (first order in the rotation)."""
+    per_arm = []
+    for i, a in enumerate(scene.arm_names):
+        d = inc[i * N_ARM_PARAMS:(i + 1) * N_ARM_PARAMS]
+        T0 = torch.as_tensor(state.T[a], dtype=DTYPE)
+        w = d[3:6]
+        zero = torch.zeros((), dtype=DTYPE)
+        W = torch.stack([torch.stack([zero, -w[2], w[1]]), torch.stack([w[2], zero, -w[0]]),
+                         torch.stack([-w[1], w[0], zero])])
+        R = (torch.eye(3, dtype=DTYPE) + W) @ T0[:3, :3]
+        t = T0[:3, 3] + d[0:3]
+        T_cb = torch.cat([torch.cat([R, t[:, None]], dim=1), torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=DTYPE)])
+        sign = torch.as_tensor(np.asarray(state.initial.arms[a].joint_sign, np.float64), dtype=DTYPE)
+        q = scene.q0[a] - sign * (torch.as_tensor(state.dz[a], dtype=DTYPE) + d[6:13])
+        poses = scene.kin[a].link_poses_torch(q, scene.width[a])
+        per_arm.append(T_cb @ torch.stack([poses[n] for n in scene.link_names], dim=1))
+    return torch.cat(per_arm, dim=1)
+
+
+def _twist_jacobian(scene: CalibrationScene, state: _State) -> tuple[np.ndarray, np.ndarray]:
+    """T_camera_slot (F, S, 4, 4) and d(twist of each slot)/d(params) (F, S, 6, n_params) (v then w)."""
+    n = N_ARM_PARAMS * len(scene.arm_names)
+    zero = torch.zeros(n, dtype=DTYPE)
+    with torch.no_grad():
+        T = _slot_poses(scene, state, zero)
+    dT = torch.func.jacfwd(lambda x: _slot_poses(scene, state, x))(zero)  # (F, S, 4, 4, n)
+    T = T.numpy()
+    dT = dT.numpy()
+    R = T[..., :3, :3]
+    t = T[..., :3, 3]
+    dR_Rt = np.einsum("fsijn,fskj->fsikn", dT[..., :3, :3, :], R)  # dR R^T = [w]x
+    w = np.stack([dR_Rt[..., 2, 1, :] - dR_Rt[..., 1, 2, :], dR_Rt[..., 0, 2, :] - dR_Rt[..., 2, 0, :],
+                  dR_Rt[..., 1, 0, :] - dR_Rt[..., 0, 1, :]], axis=-2) / 2.0
+    v = dT[..., :3, 3, :] - np.einsum("fsikn,fsk->fsin", dR_Rt, t)
+    return T, np.concatenate([v, w], axis=-2)
+
+
+@dataclass
+class _Residuals:
+    key: np.ndarray  # (N,) frame * S + slot
+    J: np.ndarray  # (N, 6) derivative w.r.t. the slot's twist
+    r: np.ndarray  # (N,)
+
+
+def _depth_residuals(hard: HardRender, obs: _LevelObs, f: int, n_slots: int) -> _Residuals | None:
+    sel = hard.mask & obs.depth_mask[f]
+    idx = np.flatnonzero(sel.ravel())
+    if idx.size == 0:
+        return None
+    rays = obs.rays[idx]
+    n = hard.normal_camera.reshape(-1, 3)[idx].astype(np.float64)
+    dn = np.einsum("ij,ij->i", n, rays)
+    keep = np.abs(dn) / np.linalg.norm(rays, axis=1) >= MIN_COS_INCIDENCE
+    idx, rays, n, dn = idx[keep], rays[keep], n[keep], dn[keep]
+    z = hard.depth_m.reshape(-1)[idx].astype(np.float64)
+    J = np.concatenate([n / dn[:, None], -z[:, None] * np.cross(n, rays) / dn[:, None]], axis=1)
+    slot = hard.slot.reshape(-1)[idx]
+    return _Residuals(key=f * n_slots + slot, J=J, r=z - obs.depth[f].reshape(-1)[idx])
+
+
+def _contour_residuals(hard: HardRender, T_f: np.ndarray, fo: _FrameObs, intr: CameraIntrinsics, f: int,
+                       points: np.ndarray, point_link: np.ndarray, n_links: int, n_arms: int,
+                       band: float, max_points: int) -> _Residuals | None:
+    H, W = hard.slot.shape
+    if not hard.mask.any():
+        return None
+    sdf_r = signed_distance(hard.mask)
+    # Nearest rendered pixel of every pixel, to know which slot draws the outline near a sample.
+    outside = (~hard.mask).astype(np.uint8)
+    _, labels = cv2.distanceTransformWithLabels(outside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE,
+                                                labelType=cv2.DIST_LABEL_PIXEL)
+    lut_slot = np.full(labels.max() + 1, -1, np.int64)
+    lut_depth = np.zeros(labels.max() + 1)
+    lut_slot[labels[hard.mask]] = hard.slot[hard.mask]
+    lut_depth[labels[hard.mask]] = hard.depth_m[hard.mask]
+    K = intr.K
+    keys, Js, rs = [], [], []
+    for a in range(n_arms):
+        slots = a * n_links + point_link
+        R = T_f[slots, :3, :3]
+        t = T_f[slots, :3, 3]
+        p = np.einsum("nij,nj->ni", R, points) + t
+        z = p[:, 2]
+        front = z > 0.05
+        p, slots, z = p[front], slots[front], z[front]
+        u = K[0, 0] * p[:, 0] / z + K[0, 2]
+        v = K[1, 1] * p[:, 1] / z + K[1, 2]
+        ok = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        p, slots, z, u, v = p[ok], slots[ok], z[ok], u[ok], v[ok]
+        s_r = _bilinear(sdf_r, u, v)
+        ui, vi = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
+        lab = labels[vi, ui]
+        ok = ((np.abs(s_r) <= band) & (lut_slot[lab] == slots) & (z <= lut_depth[lab] + 0.03)
+              & ~fo.near_ignore[vi, ui])
+        if not ok.any():
+            continue
+        p, slots, z, u, v, s_r = p[ok], slots[ok], z[ok], u[ok], v[ok], s_r[ok]
+        g = np.stack([_bilinear(fo.gx, u, v), _bilinear(fo.gy, u, v)], axis=1)
+        x, y = p[:, 0], p[:, 1]
+        # a = grad_u SDF . du/dp (pinhole Jacobian; distortion is ignored in the derivative only).
+        a_vec = np.stack([g[:, 0] * K[0, 0] / z, g[:, 1] * K[1, 1] / z,
+                          -(g[:, 0] * K[0, 0] * x + g[:, 1] * K[1, 1] * y) / z**2], axis=1)
+        keys.append(f * n_links * n_arms + slots)
+        Js.append(np.concatenate([a_vec, np.cross(p, a_vec)], axis=1))
+        rs.append(_bilinear(fo.sdf, u, v) - s_r)
+    if not keys:
+        return None
+    key, J, r = np.concatenate(keys), np.concatenate(Js), np.concatenate(rs)
+    if len(r) > max_points:
+        pick = np.linspace(0, len(r) - 1, max_points).round().astype(np.int64)
+        key, J, r = key[pick], J[pick], r[pick]
+    return _Residuals(key=key, J=J, r=r)
+
+
+def _cat(parts: list[_Residuals | None]) -> _Residuals | None:
+    parts = [p for p in parts if p is not None]
+    if not parts:
+        return None
+    return _Residuals(np.concatenate([p.key for p in parts]), np.concatenate([p.J for p in parts]),
+                      np.concatenate([p.r for p in parts]))
+
+
+def _huber(r: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Huber cost (in units of s^2 / 2 ... normalised to r^2/2s^2 inside) and IRLS weights."""
+    a = np.abs(r) / s
+    cost = np.where(a <= 1.0, 0.5 * a**2, a - 0.5)
+    weight = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
+    return cost, weight
+
+
+@dataclass
+class _Linearisation:
+    cost: float
+    H: np.ndarray
+    g: np.ndarray
+    mask_mismatch_px: float
+    depth_abs_mean_m: float
+    n_depth: int
+    n_contour: int
+    contour_rms_px: float
+
+
+def _linearise(scene: CalibrationScene, state: _State, obs: _LevelObs, fobs: list[_FrameObs],
+               options: LMOptions, stride: int, need_jacobian: bool = True) -> _Linearisation:
+    rc = scene.raycaster(obs.intrinsics, options.n_threads)
+    if need_jacobian:
+        T, Xi = _twist_jacobian(scene, state)
+    else:
+        with torch.no_grad():
+            T = _slot_poses(scene, state, torch.zeros(N_ARM_PARAMS * len(scene.arm_names), dtype=DTYPE)).numpy()
+        Xi = None
+    pts = scene.samples.subset(stride)
+    S = scene.n_slots
+    dparts, cparts = [], []
+    mismatch = 0.0
+    for f in range(len(scene.frames)):
+        hard = rc.render(T[f])
+        mismatch += float(((hard.mask != obs.mask[f]) & obs.valid[f]).sum())
+        dparts.append(_depth_residuals(hard, obs, f, S))
+        cparts.append(_contour_residuals(hard, T[f], fobs[f], obs.intrinsics, f, pts.points_link, pts.link_index,
+                                         len(scene.link_names), len(scene.arm_names), options.band_px,
+                                         options.max_contour_points))
+    n_params = N_ARM_PARAMS * len(scene.arm_names)
+    H = np.zeros((n_params, n_params))
+    g = np.zeros(n_params)
+    cost = 0.0
+    stats = {"depth_abs": 0.0, "n_depth": 0, "n_contour": 0, "contour_rms": 0.0}
+    for res, sigma, weight, name in ((_cat(dparts), options.depth_sigma_m, 1.0, "depth"),
+                                     (_cat(cparts), options.contour_sigma_px, options.beta, "contour")):
+        if res is None or len(res.r) == 0:
+            continue
+        c, w = _huber(res.r, sigma)
+        scale = weight / len(res.r)
+        cost += scale * float(c.sum())
+        if name == "depth":
+            stats["depth_abs"] = float(np.abs(res.r).mean())
+            stats["n_depth"] = len(res.r)
+        else:
+            stats["n_contour"] = len(res.r)
+            stats["contour_rms"] = float(np.sqrt(np.mean(res.r**2)))
+        if Xi is None:
+            continue
+        # Per (frame, slot): A = sum w J J^T / s^2, b = sum w J r / s^2, then chain with the twist Jacobian.
+        wj = res.J * (w / sigma**2)[:, None]
+        A = np.zeros((len(scene.frames) * S, 6, 6))
+        b = np.zeros((len(scene.frames) * S, 6))
+        np.add.at(A, res.key, wj[:, :, None] * res.J[:, None, :])
+        np.add.at(b, res.key, wj * res.r[:, None])
+        Xf = Xi.reshape(-1, 6, n_params)
+        used = np.unique(res.key)
+        H += scale * np.einsum("kin,kij,kjm->nm", Xf[used], A[used], Xf[used])
+        g += scale * np.einsum("kin,ki->n", Xf[used], b[used])
+    return _Linearisation(cost=cost, H=H, g=g, mask_mismatch_px=mismatch, depth_abs_mean_m=stats["depth_abs"],
+                          n_depth=int(stats["n_depth"]), n_contour=int(stats["n_contour"]),
+                          contour_rms_px=stats["contour_rms"])
+
+
+def refine_lm(scene: CalibrationScene, initial: Calibration, intrinsics: CameraIntrinsics,
+              options: LMOptions = LMOptions(),
+              on_step: Callable[[int, Calibration, dict[str, float]], None] | None = None) -> RefineResult:
+    """Robust Levenberg-Marquardt refinement of every arm's T_camera_base and encoder zeros."""
+    t_start = time.perf_counter()
+    torch.set_num_threads(max(1, options.n_threads))
+    state = _State(initial, scene.arm_names)
+    history: list[dict[str, float]] = []
+    step_no = 0
+    for li, ((scale, iters), stride) in enumerate(zip(options.levels, options.point_strides, strict=True)):
+        obs = _level_obs(scene.frames, intrinsics, scale, options.depth_erode_px)
+        fobs = [_frame_obs(obs, f) for f in range(len(scene.frames))]
+        lam = options.lambda_init
+        lin = _linearise(scene, state, obs, fobs, options, stride)
+        for _ in range(iters):
+            record = {"step": step_no, "level": li, "scale": scale, "loss": lin.cost, "lambda": lam,
+                      "mask_mismatch_pct": 100.0 * lin.mask_mismatch_px / obs.valid.sum(),
+                      "depth_abs_mean_mm": 1000.0 * lin.depth_abs_mean_m, "depth_px": lin.n_depth,
+                      "contour_points": lin.n_contour, "contour_rms_px": lin.contour_rms_px}
+            history.append(record)
+            if on_step is not None:
+                on_step(step_no, state.calibration(), record)
+            step_no += 1
+            accepted = False
+            for _ in range(6):
+                D = np.diag(np.diag(lin.H)) + 1e-12 * np.eye(len(lin.g))
+                step = np.linalg.solve(lin.H + lam * D, -lin.g)
+                cand = state.moved(step)
+                lin_c = _linearise(scene, cand, obs, fobs, options, stride)
+                if lin_c.cost < lin.cost:
+                    state, lin, accepted = cand, lin_c, True
+                    lam = max(lam / 3.0, 1e-7)
+                    break
+                lam *= 4.0
+            if not accepted or np.abs(step).max() < options.min_step:
+                break
+    return RefineResult(calibration=state.calibration(), history=history, seconds=time.perf_counter() - t_start)
+
+
+__all__ = ["LMOptions", "PlayFrame", "refine_lm", "signed_distance"]

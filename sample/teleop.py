@@ -1,0 +1,77 @@
+"""``--mode teleop``: the sample's tasks as if teleoperated on the real robot, written as a LeRobot dataset.
+
+Same seed, same session: the scene, calibration and episode motions are those of the recorded
+sample (episode k here is episode k there), but the camera sees the robot itself (no operator,
+no exoskeleton), so this is the robot-domain dataset an adapted sample should resemble. Frames
+are rendered on the uniform ``fps`` grid (LeRobot's timeline), with the same colour and depth
+sensor model as the recordings; state and joints come from the true joints, as a robot's own
+encoders would give them. Written with ``stages.write.LeRobotWriter`` (video RGB, native depth).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sample import sensors, timing
+from sample.generate import SampleGenerator, SampleSummary, _rng, object_poses, plan_files
+from stages.write import LeRobotWriter, WriteEpisode, airexo_metadata
+
+TELEOP_REPO_ID = "local/airexo2_sample_teleop"
+_RNG_TELEOP = 100
+
+
+def generate_teleop(out: Path, seed: int = 0, n_episodes: int = 3, short: bool = False) -> SampleSummary:
+    """Write the teleop LeRobot dataset to ``out`` (which must not exist yet; LeRobot creates it)."""
+    t_start = time.perf_counter()
+    out = Path(out)
+    if out.exists():
+        raise FileExistsError(f"{out} exists; the teleop dataset is written to a new folder")
+    gen = SampleGenerator(seed)
+    files = plan_files(gen.scene, gen.fks, seed, n_episodes, short)
+    calibration = gen.calibrate(files)
+    fps = int(round(timing.CAMERA_RATE_HZ))
+    intr = gen.scene.intrinsics
+    slots = [(fp, slot) for fp in files for slot in fp.slots]
+    max_frames = max(int(slot.plan.duration_s * fps) + 1 for _, slot in slots)
+    summary = SampleSummary(out_dir=out, recordings=[])
+    with LeRobotWriter(out, repo_id=TELEOP_REPO_ID, fps=fps, arms=gen.arms, height=intr.height, width=intr.width,
+                       max_episode_frames=max_frames, robot_type="flexiv_rizon4_dual") as writer:
+        for fp, slot in slots:
+            t = slot.start_s + np.arange(int(slot.plan.duration_s * fps) + 1) / fps
+            links, truth = gen.link_poses(fp, t)
+            n = len(t)
+            rgb = np.empty((n, intr.height, intr.width, 3), np.uint8)
+            depth = np.empty((n, intr.height, intr.width), np.uint16)
+            state = np.empty((n, 10 * len(gen.arms)), np.float32)
+            joints = np.empty((n, 8 * len(gen.arms)), np.float32)
+            for i in range(n):
+                lp = {arm: {name: T[i] for name, T in links[arm].items()} for arm in gen.arms}
+                frame = gen.renderer.render_robot(object_poses(gen.scene, slot, gen.fks, float(t[i])), lp)
+                nrng = _rng(seed, _RNG_TELEOP, slot.index, i)
+                rgb[i] = sensors.add_rgb_noise(frame.rgb, gen.noise, nrng)
+                depth[i] = sensors.depth_to_16uc1(
+                    sensors.add_depth_noise(frame.depth_m, frame.normal_camera, intr.K, gen.noise, nrng))
+                state[i], joints[i] = gen.state_rows(truth, i)
+            label = f"teleop#{slot.index}"
+            writer.add_episode(WriteEpisode(label=label, task=slot.task, rgb=rgb, depth_mm=depth, state=state,
+                                            joints=joints))
+            summary.episodes.append({"index": slot.index, "file": None, "source": label, "task": slot.task,
+                                     "frames": n, "duration_s": round((n - 1) / fps, 3)})
+        provenance = {"inputs": {}, "config": {"generator": "python -m sample --mode teleop", "seed": seed,
+                                               "episodes": n_episodes, "short": short},
+                      "project_version": _project_version()}
+        writer.finalize(airexo_metadata(intr, calibration, gen.arms, provenance))
+    summary.seconds = time.perf_counter() - t_start
+    return summary
+
+
+def _project_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("airexo-adapt")
+    except PackageNotFoundError:
+        return "unknown"
