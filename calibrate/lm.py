@@ -20,10 +20,12 @@ Both are weighted robustly (Huber, scales ``depth_sigma_m`` / ``contour_sigma_px
 kind and combined as ``depth + beta * silhouette`` (``beta`` plays the paper's role).
 
 Jacobians: each residual's derivative w.r.t. a twist of its link's pose (6-vector, camera frame)
-is analytic; the twist's derivative w.r.t. the 13 parameters of each arm (translation delta,
-rotation increment, 7 encoder-zero deltas) comes from ``torch.func.jacfwd`` through the
-differentiable FK (``ArmKinematics.link_poses_torch``). The normal equations are accumulated per
-(frame, link) as 6x6 blocks, so a step costs little beyond the ray casting.
+is analytic, and so is the twist's derivative w.r.t. the 13 parameters of each arm (translation
+delta, rotation increment, 7 encoder-zero deltas: a joint's twist is its axis through its origin,
+taken from the FK link frames). Forward-mode autodiff through pytorch-kinematics gives the same
+numbers (the tests check both against finite differences) but costs ~1.5 s a step on two cores,
+the closed form milliseconds. The normal equations are accumulated per (frame, link) as 6x6
+blocks, so a step costs little beyond the ray casting.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ import numpy as np
 import torch
 
 from calibrate.diffrender import MIN_COS_INCIDENCE, HardRender
+from calibrate.geometry import SurfaceSamples
 from calibrate.refine import DTYPE, CalibrationScene, PlayFrame, RefineResult, _level_obs, _LevelObs
 from schemas.calibration import ArmCalibration, Calibration, CameraIntrinsics
 
@@ -138,42 +141,63 @@ class _State:
         return Calibration(arms=arms, camera=self.initial.camera)
 
 
-def _slot_poses(scene: CalibrationScene, state: _State, inc: torch.Tensor) -> torch.Tensor:
-    """(F, S, 4, 4) T_camera_link at ``state`` moved by increments ``inc`` (first order in the rotation)."""
-    per_arm = []
-    for i, a in enumerate(scene.arm_names):
-        d = inc[i * N_ARM_PARAMS:(i + 1) * N_ARM_PARAMS]
-        T0 = torch.as_tensor(state.T[a], dtype=DTYPE)
-        w = d[3:6]
-        zero = torch.zeros((), dtype=DTYPE)
-        W = torch.stack([torch.stack([zero, -w[2], w[1]]), torch.stack([w[2], zero, -w[0]]),
-                         torch.stack([-w[1], w[0], zero])])
-        R = (torch.eye(3, dtype=DTYPE) + W) @ T0[:3, :3]
-        t = T0[:3, 3] + d[0:3]
-        T_cb = torch.cat([torch.cat([R, t[:, None]], dim=1), torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=DTYPE)])
-        sign = torch.as_tensor(np.asarray(state.initial.arms[a].joint_sign, np.float64), dtype=DTYPE)
-        q = scene.q0[a] - sign * (torch.as_tensor(state.dz[a], dtype=DTYPE) + d[6:13])
-        poses = scene.kin[a].link_poses_torch(q, scene.width[a])
-        per_arm.append(T_cb @ torch.stack([poses[n] for n in scene.link_names], dim=1))
-    return torch.cat(per_arm, dim=1)
+def _arm_structure(scene: CalibrationScene, arm: str) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """For one arm: child link of each of its joints, their axes (child frame), and which of the
+    scene's links each joint moves (``upstream[l, j]``: joint j lies on the path root -> link l)."""
+    kin = scene.kin[arm]
+    joints = [kin.model.joints[name] for name in kin.joint_names]
+    by_child = {j.child: j for j in kin.model.joints.values()}
+    upstream = np.zeros((len(scene.link_names), len(joints)), dtype=bool)
+    for li, link in enumerate(scene.link_names):
+        node = link
+        while node in by_child:
+            joint = by_child[node]
+            if joint.name in kin.joint_names:
+                upstream[li, kin.joint_names.index(joint.name)] = True
+            node = joint.parent
+    return [j.child for j in joints], np.stack([j.axis for j in joints]), upstream
 
 
-def _twist_jacobian(scene: CalibrationScene, state: _State) -> tuple[np.ndarray, np.ndarray]:
-    """T_camera_slot (F, S, 4, 4) and d(twist of each slot)/d(params) (F, S, 6, n_params) (v then w)."""
-    n = N_ARM_PARAMS * len(scene.arm_names)
-    zero = torch.zeros(n, dtype=DTYPE)
-    with torch.no_grad():
-        T = _slot_poses(scene, state, zero)
-    dT = torch.func.jacfwd(lambda x: _slot_poses(scene, state, x))(zero)  # (F, S, 4, 4, n)
-    T = T.numpy()
-    dT = dT.numpy()
-    R = T[..., :3, :3]
-    t = T[..., :3, 3]
-    dR_Rt = np.einsum("fsijn,fskj->fsikn", dT[..., :3, :3, :], R)  # dR R^T = [w]x
-    w = np.stack([dR_Rt[..., 2, 1, :] - dR_Rt[..., 1, 2, :], dR_Rt[..., 0, 2, :] - dR_Rt[..., 2, 0, :],
-                  dR_Rt[..., 1, 0, :] - dR_Rt[..., 0, 1, :]], axis=-2) / 2.0
-    v = dT[..., :3, 3, :] - np.einsum("fsikn,fsk->fsin", dR_Rt, t)
-    return T, np.concatenate([v, w], axis=-2)
+def _slot_poses_and_twists(scene: CalibrationScene, state: _State) -> tuple[np.ndarray, np.ndarray]:
+    """T_camera_slot (F, S, 4, 4) and d(twist of each slot)/d(params) (F, S, 6, n_params), twist = (v, w).
+
+    Left twists in the camera frame (``p' = p + w x p + v``). Per arm, with ``T_camera_base = [R | t]``:
+    a translation delta moves every link by it (v = e_k); a rotation increment ``R <- exp(w) R``
+    gives ``w = e_k, v = t x e_k``; an encoder-zero delta of joint j turns joint j by ``-sign_j``
+    and so moves every link beyond it with ``w = axis_j, v = o_j x axis_j`` (axis and origin of the
+    joint in the camera frame). Checked against finite differences of the FK in the tests.
+    """
+    F, S, L = len(scene.frames), scene.n_slots, len(scene.link_names)
+    n_params = N_ARM_PARAMS * len(scene.arm_names)
+    T = np.zeros((F, S, 4, 4))
+    Xi = np.zeros((F, S, 6, n_params))
+    for a, arm in enumerate(scene.arm_names):
+        if arm not in scene._structure:
+            scene._structure[arm] = _arm_structure(scene, arm)
+        child_links, axes, upstream = scene._structure[arm]
+        sign = np.asarray(state.initial.arms[arm].joint_sign, dtype=np.float64)
+        q = scene.q0[arm].numpy() - sign * state.dz[arm]
+        poses = scene.kin[arm].link_poses(q, scene.width[arm].numpy())
+        T_cb = state.T[arm]
+        sl = slice(a * L, (a + 1) * L)
+        T[:, sl] = np.einsum("ij,fljk->flik", T_cb, np.stack([poses[n] for n in scene.link_names], axis=1))
+        c0 = a * N_ARM_PARAMS
+        t_cb = T_cb[:3, 3]
+        for k in range(3):
+            e = np.zeros(3)
+            e[k] = 1.0
+            Xi[:, sl, 0:3, c0 + k] = e
+            Xi[:, sl, 0:3, c0 + 3 + k] = np.cross(t_cb, e)
+            Xi[:, sl, 3:6, c0 + 3 + k] = e
+        joint_T = np.einsum("ij,fnjk->fnik", T_cb, np.stack([poses[n] for n in child_links], axis=1))
+        w = np.einsum("fnij,nj->fni", joint_T[..., :3, :3], axes)  # (F, 7, 3) joint axes, camera frame
+        v = np.cross(joint_T[..., :3, 3], w)
+        for j in range(len(child_links)):
+            moved = np.flatnonzero(upstream[:, j]) + a * L
+            col = Xi[..., c0 + 6 + j]  # a view (F, S, 6)
+            col[:, moved, 0:3] = -sign[j] * v[:, None, j]
+            col[:, moved, 3:6] = -sign[j] * w[:, None, j]
+    return T, Xi
 
 
 @dataclass
@@ -200,8 +224,7 @@ def _depth_residuals(hard: HardRender, obs: _LevelObs, f: int, n_slots: int) -> 
 
 
 def _contour_residuals(hard: HardRender, T_f: np.ndarray, fo: _FrameObs, intr: CameraIntrinsics, f: int,
-                       points: np.ndarray, point_link: np.ndarray, n_links: int, n_arms: int,
-                       band: float, max_points: int) -> _Residuals | None:
+                       samples: SurfaceSamples, n_arms: int, band: float, max_points: int) -> _Residuals | None:
     H, W = hard.slot.shape
     if not hard.mask.any():
         return None
@@ -216,23 +239,24 @@ def _contour_residuals(hard: HardRender, T_f: np.ndarray, fo: _FrameObs, intr: C
     lut_depth[labels[hard.mask]] = hard.depth_m[hard.mask]
     K = intr.K
     keys, Js, rs = [], [], []
+    n_links = len(samples.link_names)
     for a in range(n_arms):
-        slots = a * n_links + point_link
-        R = T_f[slots, :3, :3]
-        t = T_f[slots, :3, 3]
-        p = np.einsum("nij,nj->ni", R, points) + t
+        slots = a * n_links + samples.link_index
+        p = samples.transformed(T_f[a * n_links:(a + 1) * n_links])
         z = p[:, 2]
         front = z > 0.05
         p, slots, z = p[front], slots[front], z[front]
         u = K[0, 0] * p[:, 0] / z + K[0, 2]
         v = K[1, 1] * p[:, 1] / z + K[1, 2]
         ok = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        ui, vi = np.rint(u[ok]).astype(np.int64), np.rint(v[ok]).astype(np.int64)
+        # Cheap integer pre-selection (most samples are far from the outline), exact test below.
+        ok[ok] = (np.abs(sdf_r[vi, ui]) <= band + 1.0) & ~fo.near_ignore[vi, ui]
         p, slots, z, u, v = p[ok], slots[ok], z[ok], u[ok], v[ok]
         s_r = _bilinear(sdf_r, u, v)
         ui, vi = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
         lab = labels[vi, ui]
-        ok = ((np.abs(s_r) <= band) & (lut_slot[lab] == slots) & (z <= lut_depth[lab] + 0.03)
-              & ~fo.near_ignore[vi, ui])
+        ok = (np.abs(s_r) <= band) & (lut_slot[lab] == slots) & (z <= lut_depth[lab] + 0.03)
         if not ok.any():
             continue
         p, slots, z, u, v, s_r = p[ok], slots[ok], z[ok], u[ok], v[ok], s_r[ok]
@@ -284,11 +308,8 @@ class _Linearisation:
 def _linearise(scene: CalibrationScene, state: _State, obs: _LevelObs, fobs: list[_FrameObs],
                options: LMOptions, stride: int, need_jacobian: bool = True) -> _Linearisation:
     rc = scene.raycaster(obs.intrinsics, options.n_threads)
-    if need_jacobian:
-        T, Xi = _twist_jacobian(scene, state)
-    else:
-        with torch.no_grad():
-            T = _slot_poses(scene, state, torch.zeros(N_ARM_PARAMS * len(scene.arm_names), dtype=DTYPE)).numpy()
+    T, Xi = _slot_poses_and_twists(scene, state)
+    if not need_jacobian:
         Xi = None
     pts = scene.samples.subset(stride)
     S = scene.n_slots
@@ -298,9 +319,8 @@ def _linearise(scene: CalibrationScene, state: _State, obs: _LevelObs, fobs: lis
         hard = rc.render(T[f])
         mismatch += float(((hard.mask != obs.mask[f]) & obs.valid[f]).sum())
         dparts.append(_depth_residuals(hard, obs, f, S))
-        cparts.append(_contour_residuals(hard, T[f], fobs[f], obs.intrinsics, f, pts.points_link, pts.link_index,
-                                         len(scene.link_names), len(scene.arm_names), options.band_px,
-                                         options.max_contour_points))
+        cparts.append(_contour_residuals(hard, T[f], fobs[f], obs.intrinsics, f, pts, len(scene.arm_names),
+                                         options.band_px, options.max_contour_points))
     n_params = N_ARM_PARAMS * len(scene.arm_names)
     H = np.zeros((n_params, n_params))
     g = np.zeros(n_params)
@@ -323,10 +343,10 @@ def _linearise(scene: CalibrationScene, state: _State, obs: _LevelObs, fobs: lis
             continue
         # Per (frame, slot): A = sum w J J^T / s^2, b = sum w J r / s^2, then chain with the twist Jacobian.
         wj = res.J * (w / sigma**2)[:, None]
-        A = np.zeros((len(scene.frames) * S, 6, 6))
-        b = np.zeros((len(scene.frames) * S, 6))
-        np.add.at(A, res.key, wj[:, :, None] * res.J[:, None, :])
-        np.add.at(b, res.key, wj * res.r[:, None])
+        n_keys = len(scene.frames) * S
+        outer = (wj[:, :, None] * res.J[:, None, :]).reshape(-1, 36)
+        A = np.stack([np.bincount(res.key, outer[:, i], n_keys) for i in range(36)], axis=1).reshape(-1, 6, 6)
+        b = np.stack([np.bincount(res.key, wj[:, i] * res.r, n_keys) for i in range(6)], axis=1)
         Xf = Xi.reshape(-1, 6, n_params)
         used = np.unique(res.key)
         H += scale * np.einsum("kin,kij,kjm->nm", Xf[used], A[used], Xf[used])

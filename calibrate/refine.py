@@ -241,6 +241,7 @@ class CalibrationScene:
         self.q0 = {a: torch.tensor(np.stack([f.joints_rad[a] for f in frames]), dtype=DTYPE) for a in self.arm_names}
         self.width = {a: torch.tensor([f.gripper_width_m[a] for f in frames], dtype=DTYPE) for a in self.arm_names}
         self._raycasters: dict[tuple[int, int], ExoRaycaster] = {}
+        self._structure: dict[str, tuple] = {}  # arm -> joint structure, filled by calibrate.lm
 
     @property
     def n_slots(self) -> int:

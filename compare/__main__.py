@@ -26,6 +26,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-episodes", type=int, default=None,
                         help="read at most this many episodes per side, evenly spread (default: all)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--permutations", type=int, default=20,
+                        help="relabellings per classifier test for its interval and p-value (default 20)")
     parser.add_argument("--label-a", default=None)
     parser.add_argument("--label-b", default=None)
     parser.add_argument("--workspace", type=_box, default=None,
@@ -39,7 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         res = compare_datasets(args.a, args.b, args.out, max_frames=args.max_frames, max_episodes=args.max_episodes,
                                seed=args.seed, label_a=args.label_a, label_b=args.label_b,
-                               report=not args.no_report, workspace=args.workspace)
+                               report=not args.no_report, workspace=args.workspace,
+                               permutations=args.permutations)
     except InputError as exc:
         if args.debug:
             raise

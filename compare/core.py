@@ -70,12 +70,13 @@ def paired_columns(a: LoadedDataset, b: LoadedDataset, key: str) -> tuple[np.nda
     return None
 
 
-def _lowdim_c2st(a: LoadedDataset, b: LoadedDataset, key: str, seed: int) -> dict[str, Any]:
+def _lowdim_c2st(a: LoadedDataset, b: LoadedDataset, key: str, seed: int, permutations: int) -> dict[str, Any]:
     cols = paired_columns(a, b, key)
     if cols is None:
         return {"accuracy": None, "reason": f"{key} missing on one side or of different width"}
     ra, rb = evenly_spaced(a.n_rows, MAX_LOWDIM_C2ST), evenly_spaced(b.n_rows, MAX_LOWDIM_C2ST)
-    res = c2st(cols[0][ra], cols[1][rb], a.episode_index[ra], b.episode_index[rb], seed=seed)
+    res = c2st(cols[0][ra], cols[1][rb], a.episode_index[ra], b.episode_index[rb], seed=seed,
+               permutations=permutations)
     names = a.names(key)
     res["top_feature_names"] = [names[i] for i in res.get("top_features", []) if i < len(names)]
     return res
@@ -178,7 +179,8 @@ def workspace_box(a: LoadedDataset, b: LoadedDataset, kin: dict[str, Any], margi
     hi = np.quantile(p, 0.99, axis=0) + margin_m
     lo[2] = max(lo[2], 0.0)
     how = f"TCP extent (1st-99th percentile, both sides) + {margin_m:g} m"
-    how += ", back-projected with meta/airexo.json intrinsics" if K is not None else ", depth range only (no intrinsics)"
+    how += (", back-projected with meta/airexo.json intrinsics" if K is not None
+            else ", depth range only (no intrinsics)")
     return WorkspaceBox(lo, hi, K, calib_hw), how
 
 
@@ -205,7 +207,7 @@ def _jsonable(value: Any) -> Any:
 def compare_datasets(a: Any, b: Any, out_dir: str | Path, *, max_frames: int = 400, max_episodes: int | None = None,
                      seed: int = 0, label_a: str | None = None, label_b: str | None = None, report: bool = True,
                      workspace_margin_m: float = DEFAULT_MARGIN_M,
-                     workspace: tuple[Any, Any] | None = None) -> dict[str, Any]:
+                     workspace: tuple[Any, Any] | None = None, permutations: int = 20) -> dict[str, Any]:
     """Compare datasets ``a`` and ``b``; write ``out_dir/compare.json`` (+ ``report.html``, ``figures/``).
 
     Args:
@@ -219,6 +221,8 @@ def compare_datasets(a: Any, b: Any, out_dir: str | Path, *, max_frames: int = 4
         report: write the HTML report and figures (off: JSON only, faster).
         workspace_margin_m: margin around the TCP extent for the depth workspace box.
         workspace: explicit ``(min_xyz_m, max_xyz_m)`` camera-frame box instead of the TCP-derived one.
+        permutations: relabellings for each classifier test's null (interval and p-value); more =
+            a steadier interval, linearly more time (0 = frame-level Wilson interval only).
 
     Returns:
         The ``compare.json`` document; headline keys ``c2st_image_acc``, ``c2st_depth_acc``,
@@ -240,8 +244,8 @@ def compare_datasets(a: Any, b: Any, out_dir: str | Path, *, max_frames: int = 4
         (k for k in da.lowdim if k in db.lowdim and k.startswith("observation.")), STATE_KEY)
     kin = kinematic_stats(da, db, state_key, ACTION_KEY)
     dist = feature_distances(da, db)
-    c2st_state = _lowdim_c2st(da, db, state_key, seed)
-    c2st_action = _lowdim_c2st(da, db, ACTION_KEY, seed)
+    c2st_state = _lowdim_c2st(da, db, state_key, seed, permutations)
+    c2st_action = _lowdim_c2st(da, db, ACTION_KEY, seed, permutations)
 
     rgb_pairs = pair_keys(rgb_keys(da.features), rgb_keys(db.features))
     depth_pairs = pair_keys(depth_keys(da.features), depth_keys(db.features))
@@ -270,13 +274,14 @@ def compare_datasets(a: Any, b: Any, out_dir: str | Path, *, max_frames: int = 4
         xb = np.concatenate([np.asarray(fb[kb]) for _, kb in pairs], axis=1) if fb[pairs[0][1]] else np.zeros((0, 1))
         if xa.shape[0] == 0 or xb.shape[0] == 0:
             return {"accuracy": None, "reason": "no frames decoded"}
-        res = c2st(xa, xb, groups_a, groups_b, seed=seed)
+        res = c2st(xa, xb, groups_a, groups_b, seed=seed, permutations=permutations)
         res["cameras"] = [list(p) for p in pairs]
         return res
 
     c2st_image = frame_c2st(rgb_pairs, frames_a.rgb_feats, frames_b.rgb_feats)
     c2st_depth = frame_c2st(depth_pairs, frames_a.depth_feats, frames_b.depth_feats)
-    images = [{"a": ka, "b": kb, "stats_a": frames_a.rgb_stats[ka].summary(), "stats_b": frames_b.rgb_stats[kb].summary(),
+    images = [{"a": ka, "b": kb, "stats_a": frames_a.rgb_stats[ka].summary(),
+               "stats_b": frames_b.rgb_stats[kb].summary(),
                "distances": _image_distances(frames_a.rgb_stats[ka], frames_b.rgb_stats[kb])} for ka, kb in rgb_pairs]
     depth = [{"a": ka, "b": kb, "stats_a": frames_a.depth_stats[ka].summary(),
               "stats_b": frames_b.depth_stats[kb].summary()} for ka, kb in depth_pairs]
@@ -302,7 +307,7 @@ def compare_datasets(a: Any, b: Any, out_dir: str | Path, *, max_frames: int = 4
         "images": images,
         "depth": depth,
         "workspace_box": {**box.as_dict(), "how": box_how} if box is not None else {"how": box_how},
-        "settings": {"max_frames": max_frames, "max_episodes": max_episodes, "seed": seed,
+        "settings": {"max_frames": max_frames, "max_episodes": max_episodes, "seed": seed, "permutations": permutations,
                      "state_key": state_key, "action_key": ACTION_KEY},
         "timing_s": {"frames_a": frames_a.seconds, "frames_b": frames_b.seconds},
     }

@@ -42,6 +42,7 @@ class LoadedDataset:
     episodes: list[int]  # episode indices read (all episodes unless max_episodes cut them)
     episode_index: np.ndarray  # (N,) episode of every row read
     frame_index: np.ndarray  # (N,) frame index inside its episode
+    timestamp: np.ndarray  # (N,) seconds from the episode's start (where its video frame is)
     lowdim: dict[str, np.ndarray] = field(default_factory=dict)  # key -> (N, D) float64
 
     @property
@@ -214,9 +215,11 @@ def open_dataset(source: Any, *, label: str | None = None, max_episodes: int | N
     n = int(table.num_rows)
     episode_index = _column(table, "episode_index", n)[:, 0].astype(np.int64)
     frame_index = _column(table, "frame_index", n)[:, 0].astype(np.int64)
+    timestamp = _column(table, "timestamp", n)[:, 0]
     lowdim = {key: _column(table, key, n) for key in lowdim_keys(ds.meta.features) if key in table.column_names}
     return LoadedDataset(label=label or Path(spec).name or spec, spec=spec, dataset=ds, episodes=episodes,
-                         episode_index=episode_index, frame_index=frame_index, lowdim=lowdim)
+                         episode_index=episode_index, frame_index=frame_index, timestamp=timestamp,
+                         lowdim=lowdim)
 
 
 def sample_rows(data: LoadedDataset, max_frames: int | None) -> np.ndarray:
@@ -224,21 +227,55 @@ def sample_rows(data: LoadedDataset, max_frames: int | None) -> np.ndarray:
     return evenly_spaced(data.n_rows, max_frames)
 
 
+DECODE_CHUNK = 8
+"""Frames of one episode decoded per call: amortises seeking, and bounds memory (8 full-HD frames)."""
+
+
 def iter_frames(data: LoadedDataset, rows: np.ndarray, keys: list[str]) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
     """``(row, {key: image})`` for each sampled row; RGB as (H, W, 3) uint8, depth as (H, W) float32 mm.
 
-    One ``dataset[row]`` call per frame decodes just that timestamp of each video (LeRobot keeps
-    the decoders open between calls), so nothing beyond the current frame is held.
+    Video features are decoded with LeRobot's own ``decode_video_frames`` (and ``dequantize_depth``
+    for depth, with the feature's stored quantiser settings), a few timestamps of one episode per
+    call: that is what ``dataset[i]`` does for one frame, minus a thread pool per frame.
+    Image-typed features (stored in the parquet) come from ``dataset[i]``.
     """
-    features = data.features
-    for row in rows:
-        item = data.dataset[int(row)]
-        out: dict[str, np.ndarray] = {}
-        for key in keys:
-            if key not in item:
-                continue
-            out[key] = _to_hwc(item[key], depth=is_depth(features[key]))
-        yield int(row), out
+    from lerobot.configs.video import DepthEncoderConfig
+    from lerobot.datasets.depth_utils import dequantize_depth
+    from lerobot.datasets.video_utils import decode_video_frames
+
+    ds, meta, features = data.dataset, data.meta, data.features
+    video = [k for k in keys if features[k].get("dtype") == "video"]
+    other = [k for k in keys if k not in video]
+    backend = getattr(ds, "_video_backend", None)
+    tolerance = float(getattr(ds, "tolerance_s", 1e-4))
+    depth_cfg = {k: DepthEncoderConfig.from_video_info(features[k].get("info")) for k in video
+                 if is_depth(features[k])}
+    rows = np.sort(np.asarray(rows, dtype=int))
+    if rows.size == 0:
+        return
+    # Rows of one episode are contiguous, so sorted rows split into per-episode runs.
+    for ep_rows in np.split(rows, np.flatnonzero(np.diff(data.episode_index[rows])) + 1):
+        ep = int(data.episode_index[ep_rows[0]])
+        ep_meta = meta.episodes[ep]
+        for c in range(0, ep_rows.size, DECODE_CHUNK):
+            chunk = ep_rows[c:c + DECODE_CHUNK]
+            decoded: dict[str, np.ndarray] = {}
+            for key in video:
+                ts = [float(ep_meta[f"videos/{key}/from_timestamp"]) + float(data.timestamp[r]) for r in chunk]
+                path = Path(meta.root) / meta.get_video_file_path(ep, key)
+                frames = decode_video_frames(path, ts, tolerance, backend, return_uint8=True,
+                                             is_depth=key in depth_cfg)
+                if key in depth_cfg:
+                    cfg = depth_cfg[key]
+                    frames = dequantize_depth(frames, depth_min=cfg.depth_min, depth_max=cfg.depth_max,
+                                              shift=cfg.shift, use_log=cfg.use_log, output_unit="mm")
+                decoded[key] = frames.numpy() if hasattr(frames, "numpy") else np.asarray(frames)
+            for i, row in enumerate(chunk):
+                out = {key: _to_hwc(decoded[key][i], depth=key in depth_cfg) for key in video}
+                if other:
+                    item = ds[int(row)]
+                    out.update({key: _to_hwc(item[key], depth=is_depth(features[key])) for key in other if key in item})
+                yield int(row), out
 
 
 def _to_hwc(value: Any, *, depth: bool) -> np.ndarray:

@@ -105,7 +105,8 @@ def write_report(result: dict[str, Any], out_dir: Path, frames_a: Any, frames_b:
         old.unlink()
     labels = (result["a"]["label"], result["b"]["label"])
     parts: list[str] = [
-        f"<h1>Dataset comparison: <span class='a'>{_e(labels[0])}</span> vs <span class='b'>{_e(labels[1])}</span></h1>",
+        f"<h1>Dataset comparison: <span class='a'>{_e(labels[0])}</span> vs "
+        f"<span class='b'>{_e(labels[1])}</span></h1>",
         f"<p class='note'>A = <code>{_e(result['a']['source'])}</code> ({result['a']['rows_read']} rows read, "
         f"{result['a']['frames_sampled']} frames decoded) · B = <code>{_e(result['b']['source'])}</code> "
         f"({result['b']['rows_read']} rows read, {result['b']['frames_sampled']} frames decoded)</p>",
@@ -131,7 +132,8 @@ def _section_gap(result: dict[str, Any], out_dir: Path, fig_dir: Path) -> list[s
         res = result["c2st"][name]
         text, cls = verdict(res)
         ci = res.get("ci95")
-        n_txt = f"{res['n_test']} ({res['n_effective']:.0f})" if res.get("n_test") else "–"
+        units = "/".join(sorted(set(res["split"].values()))) if res.get("split") else ""
+        n_txt = f"{res['n_test']} frames, {res['folds']} folds by {units}" if res.get("n_test") else "–"
         rows.append([name, what, res.get("accuracy"), f"[{_num(ci[0])}, {_num(ci[1])}]" if ci else "–", n_txt,
                      res.get("p_value"), text])
         classes.append(cls)
@@ -139,10 +141,10 @@ def _section_gap(result: dict[str, Any], out_dir: Path, fig_dir: Path) -> list[s
            "<p class='note'>A logistic-regression classifier on cheap per-frame features (and their squares) is "
            "trained to tell A's samples from B's and scored on episodes it did not see (cross-fitted, classes "
            "balanced). Held-out accuracy 0.5 = the classifier cannot tell them apart; 1.0 = trivially separable. "
-           "Interval: Wilson 95 % on the effective number of samples (frames of one episode are correlated, "
-           "so n is shrunk by the design effect); with few episodes it is wide, and an accuracy below 0.5 is "
-           "chance, not a negative gap.</p>",
-           _table(["modality", "samples", "accuracy", "95 % CI", "n held-out (effective)", "p (acc > 0.5)", "verdict"], rows,
+           "The 95 % interval and p-value come from rerunning the test with episodes randomly relabelled between "
+           "A and B (what the accuracy does when the sides do not differ): with few episodes the interval is "
+           "wide, and an accuracy below 0.5 is chance, not a negative gap.</p>",
+           _table(["modality", "samples", "accuracy", "95 % CI", "held out", "p (permutation)", "verdict"], rows,
                   classes)]
     if any(result["c2st"][k].get("accuracy") is not None for k in result["c2st"]):
         out.append(_img(plots.c2st_figure(result["c2st"], fig_dir / "c2st.png"), out_dir, "c2st"))
@@ -191,9 +193,10 @@ def _section_episodes(result: dict[str, Any], labels: tuple[str, str], out_dir: 
     rows = []
     for side in ("a", "b"):
         e = ep[side]
-        rows.append([_Raw(f"<span class='{side}'>{side.upper()}</span>"), e["episodes"], e["episodes_read"], e["frames"],
-                     e["fps"], e["duration_s_total"], e["length_frames"].get("min"), e["length_frames"].get("median"),
-                     e["length_frames"].get("max"), e["duration_s"].get("median"), len(e["tasks"])])
+        rows.append([_Raw(f"<span class='{side}'>{side.upper()}</span>"), e["episodes"], e["episodes_read"],
+                     e["frames"], e["fps"], e["duration_s_total"], e["length_frames"].get("min"),
+                     e["length_frames"].get("median"), e["length_frames"].get("max"),
+                     e["duration_s"].get("median"), len(e["tasks"])])
     return ["<h2>Episodes</h2>",
             _table(["", "episodes", "read", "frames", "fps", "total (s)", "min len", "median len", "max len",
                     "median (s)", "tasks"], rows),

@@ -58,11 +58,7 @@ def run(dataset_dir: Path, out_dir: Path, episodes: int | None, visual_cfg: Any)
         ep = ingest_episode(span, config, calibration, lower)
         t_ingest = time.perf_counter() - t0
         qa = EpisodeQA(out_dir, f"episode_{k:03d}", fps=config.fps or 10.0, n_frames=ep.n_frames)
-        rgb_in = ep.rgb
-
-        def on_frame(fr: Any, qa: EpisodeQA = qa, rgb_in: np.ndarray = rgb_in) -> None:
-            qa.add(fr.index, rgb_in[fr.index], fr.rgb, fr.human_mask, fr.robot_mask, fr.depth_mm)
-
+        on_frame = qa.callback(ep.rgb)
         ep_prof = Profile()
         t0 = time.perf_counter()
         vis = visual_episode(ep, config, calibration, reference, visual_cfg, profile=ep_prof, on_frame=on_frame)

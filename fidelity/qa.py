@@ -8,11 +8,16 @@ The contact sheet has one row per sampled frame and a fourth column with the ada
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import av
 import cv2
 import numpy as np
+
+if TYPE_CHECKING:
+    from stages.visual import AdaptedFrame
 
 PANEL_SCALE = 0.5
 """Each panel is drawn at this fraction of the frame size (640x360 -> 320x180; three panels per row)."""
@@ -89,6 +94,14 @@ class EpisodeQA:
             extra = _small(depth_panel(adapted_depth_mm), self.scale) if adapted_depth_mm is not None else None
             sheet_row = row if extra is None else np.concatenate([row, _label(extra, "depth")], axis=1)
             self._rows.append(sheet_row)
+
+    def callback(self, input_rgb: np.ndarray) -> Callable[[AdaptedFrame], None]:
+        """An ``on_frame`` for :func:`stages.visual.visual_episode`: ``input_rgb`` is the episode's (N, H, W, 3)."""
+
+        def on_frame(fr: AdaptedFrame) -> None:
+            self.add(fr.index, input_rgb[fr.index], fr.rgb, fr.human_mask, fr.robot_mask, fr.depth_mm)
+
+        return on_frame
 
     def close(self) -> tuple[Path, Path]:
         """Finish the MP4 and write the contact sheet; returns (mp4 path, png path)."""

@@ -26,7 +26,7 @@ from typing import Any
 import psutil
 
 from pipeline.executor import make_executor
-from pipeline.registry import default_pipeline, floor_pipeline
+from pipeline.registry import default_pipeline, floor_pipeline, warm_up
 from pipeline.report import RunReport
 from pipeline.run import AdaptOptions, adapt
 
@@ -101,10 +101,6 @@ def _warm_imports() -> None:
     """Import the heavy libraries before timing (several seconds on a cold start, not pipeline work)."""
     import lerobot.datasets.lerobot_dataset  # noqa: F401
 
-    import stages.encoder_to_pose  # noqa: F401
-    import stages.filter  # noqa: F401
-    import stages.ingest  # noqa: F401
-
 
 def bench(dataset: str | Path, *, workers: int | None = None, json_path: str | Path | None = None,
           visual: str = "passthrough", salvage: bool = False) -> BenchResult:
@@ -112,13 +108,16 @@ def bench(dataset: str | Path, *, workers: int | None = None, json_path: str | P
     _warm_imports()
     runs: dict[str, dict[str, Any]] = {}
     with tempfile.TemporaryDirectory(prefix="airexo-bench-") as tmp, make_executor(workers) as executor:
+        # Imports and kinematics chains are built once per worker process; keep that out of the numbers.
+        executor.warm(warm_up, str(Path(dataset).absolute()))
         for name, spec in (("full", default_pipeline(visual)), ("floor", floor_pipeline())):
             opts = AdaptOptions(workers=workers, use_cache=False, salvage=salvage, visual=visual, quiet=True)
+            idle_mb = PeakRSS().sample() / 2**20
             with PeakRSS() as rss:
                 t0 = time.perf_counter()
                 report = adapt(dataset, Path(tmp) / name, opts, spec=spec, log=None, executor=executor)
                 wall = time.perf_counter() - t0
-            runs[name] = {"report": report, "wall_s": wall, "peak_rss_mb": rss.peak_mb}
+            runs[name] = {"report": report, "wall_s": wall, "peak_rss_mb": rss.peak_mb, "idle_rss_mb": idle_mb}
         description = executor.description
     full, floor = runs["full"], runs["floor"]
     full_report: RunReport = full["report"]
@@ -141,6 +140,7 @@ def bench(dataset: str | Path, *, workers: int | None = None, json_path: str | P
             "floor_wall_s": round(floor["wall_s"], 3),
             "floor_frames_out": floor_report.frames_out,
             "floor_peak_rss_mb": round(floor["peak_rss_mb"], 1),
+            "idle_rss_mb": round(full["idle_rss_mb"], 1),  # driver + warm workers before the run
             "floor_stages": {k: round(v, 3) for k, v in _stage_fps(floor_report).items()},
             "stage_seconds": {k: round(t.seconds, 3) for k, t in full_report.stages.items()},
         },

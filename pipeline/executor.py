@@ -40,6 +40,8 @@ class Executor(Protocol):
 
     def run(self, groups: Sequence[Sequence[Delayed]], on_result: OnResult) -> None: ...
 
+    def warm(self, fn: Callable[..., Any], *args: Any) -> None: ...
+
     def close(self) -> None: ...
 
 
@@ -58,6 +60,10 @@ class SyncExecutor:
                 continue
             with Callback(posttask=posttask):
                 dask.compute(*group, scheduler="synchronous")
+
+    def warm(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Run ``fn(*args)`` where the tasks will run (here)."""
+        fn(*args)
 
     def close(self) -> None:
         pass
@@ -87,6 +93,8 @@ class DistributedExecutor:
                                         dashboard_address=None, silence_logs=logging.WARNING)
             self.client = Client(self.cluster)
             self.description = f"LocalCluster, {n} worker process{'es' if n != 1 else ''}"
+            # The scheduler lives in this process and logs every client request at INFO.
+            logging.getLogger("distributed").setLevel(logging.WARNING)
 
     def run(self, groups: Sequence[Sequence[Delayed]], on_result: OnResult) -> None:
         from distributed import as_completed
@@ -99,14 +107,28 @@ class DistributedExecutor:
             for future in as_completed(futures):
                 on_result(future.result())  # re-raises a task's exception here
         finally:
-            self.client.cancel([f for f in futures if not f.done()])
+            pending = [f for f in futures if not f.done()]
+            if pending:  # after an error: do not let the rest run on
+                self.client.cancel(pending)
+
+    def warm(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Run ``fn(*args)`` once in every worker process (imports, per-process caches)."""
+        self.client.run(fn, *args)
 
     def close(self) -> None:
+        # Shutting down reports every worker and nanny at INFO/WARNING (workers slow to exit after a
+        # heavy torch import are killed, which is expected here): keep that out of the user's terminal.
+        quiet = [logging.getLogger(name) for name in ("distributed", "distributed.nanny", "distributed.scheduler")]
+        levels = [lg.level for lg in quiet]
+        for lg in quiet:
+            lg.setLevel(logging.ERROR)
         try:
             self.client.close()
         finally:
             if self.cluster is not None:
                 self.cluster.close()
+            for lg, level in zip(quiet, levels, strict=True):
+                lg.setLevel(level)
 
     def __enter__(self) -> DistributedExecutor:
         return self

@@ -59,6 +59,20 @@ def reference_scene(ctx: RunContext) -> Any:
     return _reference_cache[path]
 
 
+def warm_up(dataset_root: str) -> None:
+    """Import the stage modules and build the arm kinematics in this process (the benchmark's warm-up)."""
+    import stages.encoder_to_pose  # noqa: F401
+    import stages.filter  # noqa: F401
+    import stages.ingest  # noqa: F401
+    from schemas.calibration import load_calibration
+    from schemas.config import DatasetPaths, load_dataset_config
+
+    paths = DatasetPaths(Path(dataset_root))
+    ctx = RunContext(dataset_root=paths.root, config=load_dataset_config(paths.dataset_yaml),
+                     calibration=load_calibration(paths.calibration_yaml))
+    arm_kinematics(ctx)
+
+
 # ── fingerprints ────────────────────────────────────────────────────
 
 @functools.lru_cache(maxsize=16)

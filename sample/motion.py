@@ -4,7 +4,7 @@ Each arm's episode is a sequence of key poses (home, above the toy, at the toy, 
 basket slot, lowered into the basket, retreat, home) solved by IK with the gripper pointing down
 and its fingers across the toy's narrow side. Between keys the joints follow minimum-jerk
 profiles (rest to rest, C2 at the keys), the way a person slows down to grasp; on top, a few
-millidegrees of smooth wobble, since no hand holds still. The gripper width follows its own
+tenths of a degree of smooth wobble, since no hand holds still. The gripper width follows its own
 minimum-jerk keys (open, close on the toy's width, open to release). The right arm starts later so
 the two grippers never meet above the basket. ``--short`` episodes pick and lift only.
 

@@ -115,9 +115,9 @@ class SampleRenderer:
             self.robot_links[arm] = add_urdf_merged(dyn, robot_urdf, f"{arm}_robot")
             self.human_ids[arm] = {p.name: dyn.add_part(p.name, *p.mesh, p.color_rgb)
                                    for p in human.human_arm_parts(arm)}
-        self._human_set = np.array(sorted({i for arm in scene.arms for ids in self.exo_links[arm].values()
-                                           for i in ids} | {i for arm in scene.arms
-                                                            for i in self.human_ids[arm].values()}))
+        exo_ids = {i for arm in scene.arms for ids in self.exo_links[arm].values() for i in ids}
+        operator_ids = {i for arm in scene.arms for i in self.human_ids[arm].values()}
+        self._human_set = np.array(sorted(exo_ids | operator_ids))
         self._robot_set = np.array(sorted({i for arm in scene.arms for ids in self.robot_links[arm].values()
                                            for i in ids}))
 

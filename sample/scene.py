@@ -9,7 +9,7 @@ from the camera side to hold the exoskeleton's handles.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -55,7 +55,6 @@ class Scene:
     basket: SceneObject
     place_xy_world: dict[str, np.ndarray]  # where each arm drops its object, inside the basket
     basket_floor_z_m: float = 0.0
-    extra: dict[str, float] = field(default_factory=dict)
 
     @property
     def arms(self) -> list[str]:

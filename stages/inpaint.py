@@ -4,7 +4,8 @@ Default backend, **temporal background propagation** (the camera is static, the 
 table does not): each masked pixel takes its colour and depth from the nearest frame where it was
 visible, tried in this order:
 
-1. *past*: the last frame before (or at) this one where the pixel was visible;
+1. *past*: the last frame before (or at) this one where the pixel was visible (its depth: the
+   running average of the agreeing readings up to then, a better estimate than one noisy reading);
 2. *future*: for a pixel never seen so far, the first frame of the episode where it becomes visible
    (collected by a cheap first pass, :class:`FirstSeen`);
 3. *reference*: the empty-workspace recording (``reference.mcap``), if any;
@@ -21,7 +22,8 @@ has since moved), so the next candidate is tried instead.
 State is a fixed number of (H, W) images (last-seen colour/depth, first-seen colour/depth, the
 reference), never the whole video: memory is flat in episode length.
 
-A learned video inpainter (ProPainter-style) can replace this through :class:`Inpainter`.
+A learned video inpainter (ProPainter-style) can replace the colour through :class:`Inpainter`;
+:class:`TorchScriptInpainter` runs one exported to TorchScript from a local file.
 """
 
 from __future__ import annotations
@@ -55,9 +57,9 @@ class InpaintConfig:
     observe_margin_px: pixels this close to the mask are not learned as background (their colour
         mixes hand and scene on real cameras, which would leave a halo).
     spatial: OpenCV method for never-seen pixels, ``telea`` or ``ns``; spatial_radius_px its radius.
-    average_depth_frames: the background *depth* behind the human is the running average of up to
+    average_depth_frames: the background *depth* behind the human is a moving average over about
         this many agreeing observations (restarted when the surface changes), not the last single
-        noisy reading: a filled pixel is an estimate, so it should be the best one (0 = last reading).
+        noisy reading: a filled pixel is an estimate, so it should be the best one (<= 1: last reading).
     """
 
     depth_tol_mm: float = 20.0

@@ -4,13 +4,16 @@ The region is the union of
 
 * the **rendered exoskeleton** silhouette (from the encoders and the calibration), dilated a few
   pixels because calibration and encoder errors shift it by that much;
-* the **human's hands and arms**, found geometrically: pixels clearly in front of the static scene
-  (depth closer than the episode's static background depth) whose connected component touches the
-  neighbourhood of the exoskeleton's *handles* (where the hands are, by construction). Seeding
-  from the handles rather than the whole exoskeleton keeps an object held between the gripper
-  fingers out of the mask: it touches the gripper, not the handle;
-* optionally a **learned segmenter**'s person mask (MediaPipe's bundled selfie segmentation by
-  default, a local SAM-2 checkpoint as an alternative), gated by the same connectivity so that a
+* the **human's hands and arms**, found geometrically: pixels clearly in front of the scene behind
+  them (:func:`static_background_depth`: the far end of what each pixel shows over the episode,
+  and the empty-workspace reference) whose connected component touches the neighbourhood of the
+  exoskeleton's *handles* (where the hands are, by construction). Seeding from the handles rather
+  than the whole exoskeleton, and protecting a *grip zone* around the rendered fingers
+  (:func:`grip_zone`), keeps a grasped object out of the mask even where it touches the forearm
+  in the picture;
+* optionally a **learned segmenter**'s person mask (MediaPipe's bundled selfie segmentation and
+  hand landmarks, or a local SAM-2 checkpoint; off by default: the geometry alone finds every human pixel of the
+  sample, and MediaPipe costs ~20 ms a frame on these CPUs), gated by connectivity so that a
   false positive elsewhere in the scene (a poster, a doll) cannot erase part of the scene;
 * **temporal consistency**: pixels that were human in the last few frames and are still in front
   of the background stay human, so the mask does not flicker when the link to a handle is broken

@@ -22,7 +22,9 @@ from stages.masks import bbox
 
 @dataclass(frozen=True)
 class OverlayConfig:
-    """z_margin_mm: the robot wins a depth tie within this margin (contact); feather_px: edge softening."""
+    """z_margin_mm: the robot wins a depth tie within this margin (contact; :func:`composite_robot` only:
+    the chain in :mod:`stages.visual` uses the depth adaptor's z-test for colour too, so the two always
+    agree); feather_px: edge softening."""
 
     z_margin_mm: float = 5.0
     feather_px: int = 1

@@ -19,6 +19,7 @@ calibration and the URDFs with :mod:`render` and :mod:`kinematics`.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -28,12 +29,14 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol
 import numpy as np
 
 from schemas.episode import IngestedEpisode, VisualEpisode
+from schemas.errors import InputError
 from stages.depth_adapt import (
     DepthConfig,
     ReferenceScene,
     TemporalDepthFilter,
     adapt_depth,
     episode_reference_depth,
+    robot_in_front,
 )
 from stages.inpaint import FirstSeen, InpaintConfig, make_inpainter, visible_for_learning
 from stages.masks import HumanMasker, MaskConfig, PersonSegmenter, dilate, make_segmenter, static_background_depth
@@ -75,6 +78,38 @@ class VisualConfig:
     background_quantile: float = 0.9
     seed_links: tuple[str, ...] = ("link7",)
     grip_links: tuple[str, ...] = ("left_finger", "right_finger")
+
+    _NESTED = {"masks": MaskConfig, "inpaint": InpaintConfig, "overlay": OverlayConfig, "depth": DepthConfig}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any] | None) -> VisualConfig:
+        """Build from plain data (a YAML/CLI mapping), e.g. ``{"refine": "none", "masks": {"exo_dilate_px": 4}}``.
+
+        Unknown keys are an InputError naming the key.
+        """
+        if not data:
+            return cls()
+        known = {f.name for f in dataclasses.fields(cls)}
+        kwargs: dict[str, Any] = {}
+        for key, value in data.items():
+            if key not in known:
+                raise InputError(f"unknown visual option {key!r}; expected one of {sorted(known)}", key=key)
+            sub = cls._NESTED.get(key)
+            if sub is not None and isinstance(value, Mapping):
+                sub_known = {f.name for f in dataclasses.fields(sub)}
+                bad = sorted(set(value) - sub_known)
+                if bad:
+                    raise InputError(f"unknown option {bad[0]!r}; expected one of {sorted(sub_known)}",
+                                     key=f"{key}.{bad[0]}")
+                value = sub(**value)
+            elif key in ("seed_links", "grip_links"):
+                value = tuple(value)
+            kwargs[key] = value
+        return cls(**kwargs)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (for fingerprints and run reports); ``from_dict(to_dict())`` round-trips."""
+        return dataclasses.asdict(self)
 
 
 @dataclass
@@ -225,6 +260,9 @@ def iter_adapted(
             background = inp.depth_mm if ep_ref is None else ep_ref
             recorded = depth_mm[i] if denoise is None else denoise(depth_mm[i])
             out_depth, visible = adapt_depth(recorded, mask, background, robot.depth_m, config.depth)
+            if not config.depth.robot_over_invalid:  # colour still shows the robot over depth holes
+                scene = np.where(mask, background, recorded)
+                visible = robot_in_front(robot.depth_m, scene, config.depth.robot_margin_mm)
         with prof.stage("refine"):
             robot_rgb = refiner(robot.rgb, robot.depth_m > 0, inp.rgb)
         with prof.stage("overlay"):
@@ -259,6 +297,8 @@ def adapt_visual(
         )
     if out.human_mask is None or out.robot_mask is None:
         raise ValueError("out must provide human_mask and robot_mask arrays")
+    if n == 0:
+        return out
     segmenter = make_segmenter(cfg.segmenter)
     try:
         first = compute_masks(rgb, depth_mm, renders, fx, reference, cfg, out.human_mask, segmenter, profile)

@@ -147,3 +147,15 @@ def test_local_cluster_runs_the_same_graph(dataset: Path, tmp_path: Path) -> Non
     a = pd.read_parquet(tmp_path / "sync" / "data")
     b = pd.read_parquet(tmp_path / "dist" / "data")
     pd.testing.assert_frame_equal(a, b)
+
+
+@pytest.mark.slow
+def test_connects_to_a_running_scheduler(dataset: Path, tmp_path: Path) -> None:
+    """--scheduler ADDRESS: the graph runs on someone else's cluster (here an in-process one)."""
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+        report = adapt(dataset, tmp_path / "out", AdaptOptions(scheduler=cluster.scheduler_address, quiet=True),
+                       spec=fake_pipeline(), log=None)
+    assert report.executor == f"dask scheduler at {cluster.scheduler_address}"
+    assert report.frames_out == 14

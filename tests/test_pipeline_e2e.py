@@ -112,3 +112,17 @@ def test_adapt_end_to_end(dataset: Path, tmp_path: Path) -> None:
     new = pd.read_parquet(out / "data")
     np.testing.assert_array_equal(np.stack(new[KEY_STATE]), np.stack([ds.hf_dataset[i][KEY_STATE].numpy()
                                                                         for i in range(len(ds))]))
+
+
+@pytest.mark.slow
+def test_bench_writes_the_numbers(dataset: Path, tmp_path: Path) -> None:
+    from pipeline.bench import bench
+
+    path = tmp_path / "outputs" / "bench.json"
+    result = bench(dataset, workers=0, json_path=path)
+    data = json.loads(path.read_text())
+    assert {"end_to_end_fps", "floor_fps", "peak_rss_mb", "stages"} <= set(data)
+    assert data["end_to_end_fps"] > 0 and data["floor_fps"] > 0 and data["peak_rss_mb"] > 100
+    assert {"ingest", "encoder_to_pose", "filter", "write"} <= set(data["stages"])
+    assert data["details"]["frames_out"] == 44 and data["details"]["floor_frames_out"] == 44
+    assert result.end_to_end_fps == pytest.approx(data["end_to_end_fps"], rel=1e-3)

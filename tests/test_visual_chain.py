@@ -124,3 +124,24 @@ def test_chain_with_reference_depth_fill() -> None:
     for t in range(N):
         assert (out.rgb[t][ep.true_robot[t]] == 0).all()  # mask-only paints the robot flat black
         np.testing.assert_array_equal(out.depth_mm[t], ep.true_depth[t])
+
+
+def test_visual_config_from_dict_round_trip_and_errors() -> None:
+    import pytest
+
+    from schemas.errors import InputError
+
+    cfg = VisualConfig.from_dict({"refine": "none", "masks": {"exo_dilate_px": 4}, "seed_links": ["link6"]})
+    assert cfg.refine == "none" and cfg.masks.exo_dilate_px == 4 and cfg.seed_links == ("link6",)
+    assert VisualConfig.from_dict(cfg.to_dict()) == cfg
+    assert VisualConfig.from_dict(None) == VisualConfig()
+    with pytest.raises(InputError):
+        VisualConfig.from_dict({"bogus": 1})
+    with pytest.raises(InputError):
+        VisualConfig.from_dict({"inpaint": {"bogus": 1}})
+
+
+def test_empty_episode() -> None:
+    ep = SyntheticEpisode()
+    out = adapt_visual(ep.rgb[:0], ep.depth[:0], Renders(ep), FX)
+    assert out.rgb.shape == (0, H, W, 3) and out.depth_mm.shape == (0, H, W)

@@ -62,6 +62,7 @@ def _check(result: dict, ckpt: Path, horizon: int) -> None:
     assert (ckpt / "eval.png").exists()
 
 
+@pytest.mark.slow
 def test_evaluate_rise2_checkpoint(tmp_path: Path, synth_meta, synth_root: Path):
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 

@@ -15,6 +15,7 @@ import torch
 from lerobot_policy_rise2.testing import make_batch, tiny_cli_args, tiny_config
 
 
+@pytest.mark.slow
 def test_plugin_discovered_by_lerobot_factory():
     """A fresh interpreter finds `rise2` only through LeRobot's third-party plugin discovery."""
     code = """
@@ -109,6 +110,7 @@ def test_forward_and_select_action_loop(synth_root: Path, synth_meta):
     policy.config.temporal_ensemble_coeff = None
 
 
+@pytest.mark.slow
 def test_tiny_policy_overfits_one_batch(synth_root: Path, synth_meta):
     """Loss on a fixed batch (fixed noise and steps for the measurement) falls at least 10x."""
     from lerobot.policies.factory import make_policy
@@ -209,4 +211,3 @@ def test_lerobot_train_two_steps(tmp_path: Path, synth_root: Path):
     batch = pre(make_batch(synth_root, policy.config.horizon, batch_size=1))
     obs = {k: v for k, v in batch.items() if k.startswith("observation.")}
     assert post(policy.select_action(obs)).shape == (1, 20)
-
