@@ -177,8 +177,9 @@ def refine_corners_ecc(gray: np.ndarray, spec: BoardSpec, K: np.ndarray, T_init:
     to a correlation of at least ``min_correlation`` (the caller keeps the detected corners).
     """
     h_plane = K @ np.column_stack([T_init[:3, 0], T_init[:3, 1], T_init[:3, 3]])
-    # Template resolution: about one template pixel per image pixel at the board's distance.
-    px_per_m = float(np.clip(K[0, 0] / T_init[2, 3], 200.0, 2000.0))
+    # Template resolution: two template pixels per image pixel at the board's distance, at least
+    # 1000 px/m: a coarser template renders the marker bits aliased and biases the fit.
+    px_per_m = float(np.clip(2.0 * K[0, 0] / T_init[2, 3], 1000.0, 3000.0))
     px_per_m = round(px_per_m / 50.0) * 50.0
     try:
         tex, A = _ecc_template(spec, px_per_m)

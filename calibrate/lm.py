@@ -60,6 +60,7 @@ class LMOptions:
     depth_erode_px: int = 1
     lambda_init: float = 1e-3
     min_step: float = 1e-7  # stop when no parameter moves more than this (m or rad)
+    rel_tol: float = 1e-4  # ... or when a step lowers the cost by less than this fraction
     n_threads: int = 2
 
 
@@ -380,6 +381,7 @@ def refine_lm(scene: CalibrationScene, initial: Calibration, intrinsics: CameraI
                 on_step(step_no, state.calibration(), record)
             step_no += 1
             accepted = False
+            cost_before = lin.cost
             for _ in range(6):
                 D = np.diag(np.diag(lin.H)) + 1e-12 * np.eye(len(lin.g))
                 step = np.linalg.solve(lin.H + lam * D, -lin.g)
@@ -390,7 +392,8 @@ def refine_lm(scene: CalibrationScene, initial: Calibration, intrinsics: CameraI
                     lam = max(lam / 3.0, 1e-7)
                     break
                 lam *= 4.0
-            if not accepted or np.abs(step).max() < options.min_step:
+            if (not accepted or np.abs(step).max() < options.min_step
+                    or cost_before - lin.cost < options.rel_tol * cost_before):
                 break
     return RefineResult(calibration=state.calibration(), history=history, seconds=time.perf_counter() - t_start)
 

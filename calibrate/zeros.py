@@ -37,7 +37,7 @@ def circular_mean(angles_rad: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np
     first = np.take(a, 0, axis=axis)
     mean = first + wrap_pi(mean - first)
     R = np.clip(np.hypot(s, c), 1e-12, 1.0)
-    return mean, np.sqrt(-2.0 * np.log(R))
+    return mean, np.sqrt(np.maximum(-2.0 * np.log(R), 0.0))
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ hard-linked rather than copied.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import importlib
@@ -100,9 +101,16 @@ class StageCache:
             if final.exists():
                 # A forced recompute: move the old entry aside first (rename is atomic, rmtree is not).
                 old = final.parent / f".{key}.old-{uuid.uuid4().hex[:8]}"
-                os.replace(final, old)
+                with contextlib.suppress(FileNotFoundError):
+                    os.replace(final, old)
                 shutil.rmtree(old, ignore_errors=True)
-            os.replace(tmp, final)
+            try:
+                os.replace(tmp, final)
+            except OSError:
+                if not (final / VALUE_FILE).is_file():
+                    raise
+                # Another process stored this key meanwhile: same key, same inputs, same result.
+                shutil.rmtree(tmp, ignore_errors=True)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise

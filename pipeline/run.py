@@ -42,7 +42,7 @@ from pipeline.dag import (
 )
 from pipeline.executor import Executor, make_executor
 from pipeline.report import EpisodeRecord, RunReport
-from schemas.calibration import Calibration, load_calibration
+from schemas.calibration import load_calibration
 from schemas.config import DatasetConfig, DatasetPaths, load_dataset_config
 from schemas.errors import InputError
 from stages.write import MIN_EPISODE_FRAMES, LeRobotWriter, airexo_metadata, episode_to_write
@@ -151,7 +151,6 @@ class EpisodeSink:
         self.next = 0
         self.writer: LeRobotWriter | None = None
         self.intrinsics: Any = None
-        self.max_frames = 0
 
     def _print(self, text: str) -> None:
         if self.log is not None:
@@ -361,9 +360,3 @@ def _quiet_libraries() -> None:
 def _print(log: IO[str] | None, text: str, quiet: bool) -> None:
     if log is not None and not quiet:
         print(text, file=log, flush=True)
-
-
-def load_calibration_and_config(dataset: Path) -> tuple[DatasetConfig, Calibration]:
-    """Parse both YAML files of a dataset folder (InputError on any problem)."""
-    paths = DatasetPaths(dataset)
-    return load_dataset_config(paths.dataset_yaml), load_calibration(paths.calibration_yaml)

@@ -391,8 +391,8 @@ class EpisodeRenders:
         seed_ids: list[int] = []
         grip_ids: list[int] = []
         for arm in self._arms:
-            q = np.asarray(joints_rad[arm], dtype=np.float64)
-            g = np.asarray(gripper_width_m[arm], dtype=np.float64)
+            q = np.array(joints_rad[arm], dtype=np.float64)  # a writable copy: inputs may be read-only maps
+            g = np.array(gripper_width_m[arm], dtype=np.float64)
             self._robot_poses[arm] = m.robot_kin[arm].link_poses(q, g)
             self._exo_poses[arm] = (self._robot_poses[arm] if m.exo_kin[arm] is m.robot_kin[arm]
                                     else m.exo_kin[arm].link_poses(q, g))

@@ -93,3 +93,24 @@ def test_file_hash_memo_follows_changes(tmp_path: Path) -> None:
     first = cache.file_sha256(f)
     f.write_bytes(b"two!")  # new size: the memo must not be trusted
     assert cache.file_sha256(f) == sha256_file(f) != first
+
+
+def test_concurrent_store_of_the_same_key(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two workers finishing the same key: the second one's rename fails; it keeps the first entry."""
+    import pipeline.cache as cache_mod
+
+    cache = StageCache(tmp_path / "c")
+    final = cache.entry_dir("s", "k")
+    real = os.replace
+    raced = {"done": False}
+
+    def racing_replace(src, dst):
+        if Path(dst) == final and not raced["done"]:
+            raced["done"] = True
+            StageCache(tmp_path / "c").save("s", "k", {"who": "other"})  # lands first
+        return real(src, dst)
+
+    monkeypatch.setattr(cache_mod.os, "replace", racing_replace)
+    cache.save("s", "k", {"who": "me"})
+    assert cache.load("s", "k") == {"who": "other"}
+    assert [p.name for p in final.parent.iterdir()] == ["k"]

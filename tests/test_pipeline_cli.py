@@ -57,6 +57,7 @@ def test_unknown_stage_and_existing_output(tmp_path: Path, capsys: pytest.Captur
     assert "--workers" in one_error_line(capsys)
 
 
+@pytest.mark.slow
 def test_subprocess_exit_code_and_no_traceback(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, "-m", "pipeline", "adapt", str(tmp_path / "nope"), str(tmp_path / "o")],
                           capture_output=True, text=True, cwd=REPO_ROOT, timeout=120)

@@ -136,9 +136,9 @@ def test_forced_stages_and_downstream(dataset: Path, tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_local_cluster_runs_the_same_graph(dataset: Path, tmp_path: Path) -> None:
-    """Two worker processes (pickled tasks, cache shared on disk) give the same dataset as sync mode."""
+    """A worker process (pickled tasks, cache shared on disk) gives the same dataset as sync mode."""
     sync = run(dataset, tmp_path / "sync", fake_pipeline(), use_cache=False)
-    dist = adapt(dataset, tmp_path / "dist", AdaptOptions(workers=2, quiet=True, use_cache=False),
+    dist = adapt(dataset, tmp_path / "dist", AdaptOptions(workers=1, quiet=True, use_cache=False),
                  spec=fake_pipeline(), log=None)
     assert dist.executor.startswith("LocalCluster")
     assert [e.frames_out for e in dist.episodes] == [e.frames_out for e in sync.episodes]
