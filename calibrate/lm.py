@@ -206,6 +206,7 @@ class _Residuals:
     key: np.ndarray  # (N,) frame * S + slot
     J: np.ndarray  # (N, 6) derivative w.r.t. the slot's twist
     r: np.ndarray  # (N,)
+    p_link: np.ndarray | None = None  # (N, 3) silhouette samples in their link frame (for tests)
 
 
 def _depth_residuals(hard: HardRender, obs: _LevelObs, f: int, n_slots: int) -> _Residuals | None:
@@ -239,7 +240,7 @@ def _contour_residuals(hard: HardRender, T_f: np.ndarray, fo: _FrameObs, intr: C
     lut_slot[labels[hard.mask]] = hard.slot[hard.mask]
     lut_depth[labels[hard.mask]] = hard.depth_m[hard.mask]
     K = intr.K
-    keys, Js, rs = [], [], []
+    keys, Js, rs, p_links = [], [], [], []
     n_links = len(samples.link_names)
     for a in range(n_arms):
         slots = a * n_links + samples.link_index
@@ -269,13 +270,15 @@ def _contour_residuals(hard: HardRender, T_f: np.ndarray, fo: _FrameObs, intr: C
         keys.append(f * n_links * n_arms + slots)
         Js.append(np.concatenate([a_vec, np.cross(p, a_vec)], axis=1))
         rs.append(_bilinear(fo.sdf, u, v) - s_r)
+        T_s = T_f[slots]
+        p_links.append(np.einsum("nji,nj->ni", T_s[:, :3, :3], p - T_s[:, :3, 3]))
     if not keys:
         return None
-    key, J, r = np.concatenate(keys), np.concatenate(Js), np.concatenate(rs)
+    key, J, r, pl = np.concatenate(keys), np.concatenate(Js), np.concatenate(rs), np.concatenate(p_links)
     if len(r) > max_points:
         pick = np.linspace(0, len(r) - 1, max_points).round().astype(np.int64)
-        key, J, r = key[pick], J[pick], r[pick]
-    return _Residuals(key=key, J=J, r=r)
+        key, J, r, pl = key[pick], J[pick], r[pick], pl[pick]
+    return _Residuals(key=key, J=J, r=r, p_link=pl)
 
 
 def _cat(parts: list[_Residuals | None]) -> _Residuals | None:

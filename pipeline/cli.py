@@ -58,9 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--cache-dir", type=Path, metavar="DIR",
                    help="stage cache (default: .airexo-cache next to OUT)")
     a.add_argument("--no-cache", action="store_true", help="keep stage outputs only for this run")
-    a.add_argument("--visual", choices=("passthrough", "adapt"), default="passthrough",
-                   help="visual stage: passthrough (recorded frames, default) or adapt (stages.visual: "
-                        "human removed, robot rendered)")
+    a.add_argument("--visual", choices=("passthrough", "adapt"), default="adapt",
+                   help="visual stage: adapt (default; stages.visual: human and exoskeleton removed, robot "
+                        "rendered in with a z-test, depth adapted) or passthrough (recorded frames, for ablations)")
     a.add_argument("--quiet", action="store_true", help="no progress lines, no summary")
 
     p = sub.add_parser("push", parents=[common], help="upload a converted dataset to the Hugging Face Hub",
@@ -79,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--workers", type=int, default=None, metavar="N", help="as for adapt (default: one per core)")
     b.add_argument("--json", type=Path, default=Path("outputs") / "bench.json", metavar="PATH",
                    help="where to write the results (default: outputs/bench.json)")
-    b.add_argument("--visual", choices=("passthrough", "adapt"), default="passthrough")
+    b.add_argument("--visual", choices=("passthrough", "adapt"), default="adapt")
     b.add_argument("--salvage", action="store_true")
     return parser
 
