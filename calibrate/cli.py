@@ -48,7 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "calibration.yaml); the report and images go next to it")
     p.add_argument("--init", type=Path, default=None,
                    help="start the refinement from this calibration.yaml instead of the board/zero-pose stage")
-    p.add_argument("--masks", type=Path, default=None, help="masks folder (default: calibration_session.masks)")
+    p.add_argument("--masks", default=None,
+                   help="masks folder (default: calibration_session.masks), or 'auto': masks from depth against "
+                        "the static background and reference.mcap (calibrate.automask; less exact)")
     p.add_argument("--frames", type=int, default=40, help="play frames used for the refinement (paper: 40)")
     p.add_argument("--optimizer", choices=("lm", "adam"), default="lm",
                    help="lm: robust Levenberg-Marquardt (default, converges in ~20 renders); "
@@ -100,14 +102,33 @@ def run(args: argparse.Namespace) -> dict:
     exo_urdf = resolve_urdf(config.exoskeleton_urdf)
     kin = _arms_kinematics(config, exo_urdf)
     lower = {arm: k.joint_lower_rad for arm, k in kin.items()}
-    play = load_play(session.play_mcap, args.masks or session.masks_dir, config, initial, lower,
-                     n_frames=args.frames)
+    auto = args.masks == "auto"
+    masks_dir = None if auto else Path(args.masks) if args.masks else session.masks_dir
+    play = load_play(session.play_mcap, masks_dir, config, initial, lower, n_frames=args.frames)
     intr = initial.camera or play.intrinsics
     scene = CalibrationScene(exo_urdf, kin, play.train)
+    if auto:
+        from calibrate.automask import auto_masks
+        from stages.ingest import read_reference
+
+        ref_depth = ref_rgb = None
+        if paths.reference_mcap is not None:
+            depths, colors = read_reference(paths.reference_mcap, intr, with_color=True)
+            ref_depth = np.median(depths, axis=0).astype(np.uint16)
+            ref_rgb = np.median(colors, axis=0).astype(np.uint8)
+        scene = CalibrationScene(exo_urdf, kin, auto_masks(scene, initial, intr, ref_depth, ref_rgb),
+                                 samples=scene.samples)
+        if play.heldout:
+            held = CalibrationScene(exo_urdf, kin, play.heldout, samples=scene.samples)
+            play.heldout = auto_masks(held, initial, intr, ref_depth, ref_rgb)
+        report["masks"] = "auto (depth foreground, calibrate.automask)"
     timings["load_play"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     if args.optimizer == "lm":
-        result = refine_lm(scene, initial, intr, LMOptions(n_threads=args.threads))
+        # Automatic masks leave whole links unseen (the wrist behind the hands): hold what the data
+        # cannot see near its start with a prior twice as wide as the expected initial error.
+        prior = (0.04, np.radians(4.0), np.radians(4.0)) if auto else None
+        result = refine_lm(scene, initial, intr, LMOptions(n_threads=args.threads, prior_sigma=prior))
     else:
         result = refine(scene, initial, intr, RefineOptions(n_threads=args.threads))
     refined = result.calibration

@@ -173,7 +173,7 @@ class ExoRaycaster:
         # Flat face normals: the tangent-plane depth gradient needs the plane actually hit.
         self.renderer = Renderer(intrinsics, smooth_normals=False, n_threads=n_threads)
         self._parts: list[tuple[int, int]] = []  # (part id, slot)
-        for a, arm in enumerate(self.arms):
+        for a in range(len(self.arms)):
             for link, ids in self.renderer.add_urdf(urdf_path).items():
                 if link not in self.link_names:
                     raise ValueError(f"link {link!r} of {urdf_path} has visuals but no surface samples")

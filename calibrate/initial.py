@@ -5,8 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import numpy as np
-
 from calibrate.board import BoardPose, camera_base_from_board, estimate_board_pose
 from calibrate.config import BoardSpec, SessionSpec
 from calibrate.session import read_color_frames, read_encoders

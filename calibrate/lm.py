@@ -40,7 +40,7 @@ import torch
 
 from calibrate.diffrender import MIN_COS_INCIDENCE, HardRender
 from calibrate.geometry import SurfaceSamples
-from calibrate.refine import DTYPE, CalibrationScene, PlayFrame, RefineResult, _level_obs, _LevelObs
+from calibrate.refine import CalibrationScene, PlayFrame, RefineResult, _level_obs, _LevelObs
 from schemas.calibration import ArmCalibration, Calibration, CameraIntrinsics
 
 N_ARM_PARAMS = 13  # translation delta (3), rotation increment (3), encoder-zero deltas (7)
@@ -60,7 +60,11 @@ class LMOptions:
     depth_erode_px: int = 1
     lambda_init: float = 1e-3
     min_step: float = 1e-7  # stop when no parameter moves more than this (m or rad)
-    rel_tol: float = 1e-4  # ... or when a step lowers the cost by less than this fraction
+    prior_sigma: tuple[float, float, float] | None = None  # (m, rad, rad): Gaussian prior on the deltas
+    # from the initial calibration (translation, rotation, each joint zero); None = none. It keeps
+    # parameters the data cannot see (a wrist hidden by hands in every frame) where they started.
+    rel_tol: float = 0.0  # ... or when a step lowers the cost by less than this fraction (0: off; the weak
+    # base-yaw / joint-1 direction keeps improving by tiny cost decrements, so we run the iterations)
     n_threads: int = 2
 
 
@@ -309,6 +313,18 @@ class _Linearisation:
     contour_rms_px: float
 
 
+def _prior_terms(state: _State, sigma: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """Deltas from the initial calibration in the increment parametrisation, and their prior weights."""
+    xs, ws = [], []
+    for a in state.arms:
+        T0 = np.asarray(state.initial.arms[a].T_camera_base, dtype=np.float64)
+        dt = state.T[a][:3, 3] - T0[:3, 3]
+        dr = cv2.Rodrigues(state.T[a][:3, :3] @ T0[:3, :3].T)[0].reshape(3)
+        xs.append(np.concatenate([dt, dr, state.dz[a]]))
+        ws.append(np.concatenate([np.full(3, sigma[0] ** -2), np.full(3, sigma[1] ** -2), np.full(7, sigma[2] ** -2)]))
+    return np.concatenate(xs), np.concatenate(ws)
+
+
 def _linearise(scene: CalibrationScene, state: _State, obs: _LevelObs, fobs: list[_FrameObs],
                options: LMOptions, stride: int, need_jacobian: bool = True) -> _Linearisation:
     rc = scene.raycaster(obs.intrinsics, options.n_threads)
@@ -355,6 +371,11 @@ def _linearise(scene: CalibrationScene, state: _State, obs: _LevelObs, fobs: lis
         used = np.unique(res.key)
         H += scale * np.einsum("kin,kij,kjm->nm", Xf[used], A[used], Xf[used])
         g += scale * np.einsum("kin,ki->n", Xf[used], b[used])
+    if options.prior_sigma is not None:
+        x, w = _prior_terms(state, options.prior_sigma)
+        cost += 0.5 * float(np.sum(w * x**2))
+        H += np.diag(w)
+        g += w * x
     return _Linearisation(cost=cost, H=H, g=g, mask_mismatch_px=mismatch, depth_abs_mean_m=stats["depth_abs"],
                           n_depth=int(stats["n_depth"]), n_contour=int(stats["n_contour"]),
                           contour_rms_px=stats["contour_rms"])

@@ -17,7 +17,8 @@ def calibration_errors(calibration: Calibration, truth: Calibration) -> dict[str
         if arm not in truth.arms:
             continue
         T, Tt = cal.T_camera_base, truth.arms[arm].T_camera_base
-        dz = np.degrees(np.abs(wrap_pi(np.asarray(cal.encoder_zero_rad) - np.asarray(truth.arms[arm].encoder_zero_rad))))
+        dz = np.degrees(np.abs(wrap_pi(np.asarray(cal.encoder_zero_rad)
+                                       - np.asarray(truth.arms[arm].encoder_zero_rad))))
         out[arm] = {
             "translation_err_mm": float(np.linalg.norm(T[:3, 3] - Tt[:3, 3]) * 1000.0),
             "rotation_err_deg": float(np.degrees(rotation_angle_rad(T[:3, :3], Tt[:3, :3]))),

@@ -17,11 +17,19 @@ Objective per frame i, as in the paper,
 * Schedule: a coarse-to-fine pyramid (1/4, 1/2, then full resolution) with Adam restarted and
   cosine-decayed at each level. At 1/4 resolution the 20-30 px initial misalignment is 5-8 px,
   inside the splat's reach, and a step costs 1/16 of a full-resolution one; the last level runs
-  at full resolution with a small learning rate for the sub-pixel finish. ~250 steps replace the
-  paper's 1000 at lr 1e-4 (which moves a parameter at most 0.1 in total, and slowly).
+  at full resolution with a small learning rate for the sub-pixel finish.
 
 Pixels marked "ignore" in the observed mask (hands, which the paper avoids by keeping them
 below the exoskeleton) count in neither term.
+
+Measured (synthetic two-arm case, 12 frames, 20 mm / 2 deg / 2 deg start): after 190 Adam steps
+the mask mismatch is down from 4.8 % to 0.23 % of the image but the parameters are still 2-3 mm
+and 1.2-1.8 deg off, drifting slowly along the valley where a base rotation about joint 1's axis
+trades against joint 1's zero (only the base link's own outline separates them). A diagonal
+preconditioner (Adam) does not fix a correlated valley; Gauss-Newton does. So
+``calibrate.lm`` (Levenberg-Marquardt on the same evidence) is the default and reaches the
+targets in ~20 renders; this module stays as the paper's method for comparison
+(``python -m calibrate --optimizer adam``).
 """
 
 from __future__ import annotations

@@ -104,13 +104,13 @@ def write_report(path: Path, report: dict[str, Any]) -> None:
 def summary_text(report: dict[str, Any]) -> str:
     """A few lines for the terminal: the headline numbers beside the paper's."""
     lines = []
-    if "translation_err_mm" in report:
-        ini = report.get("initial", {})
-        lines.append(f"vs truth   translation {ini.get('translation_err_mm', float('nan')):.2f} -> "
-                     f"{report['translation_err_mm']:.3f} mm   rotation {ini.get('rotation_err_deg', float('nan')):.3f}"
-                     f" -> {report['rotation_err_deg']:.3f} deg   joint zeros (max) "
-                     f"{ini.get('joint_zero_err_deg_max', float('nan')):.3f} -> {report['joint_zero_err_deg_max']:.3f} deg")
     ini = report.get("initial", {})
+    nan = float("nan")
+    if "translation_err_mm" in report:
+        lines.append(f"vs truth   translation {ini.get('translation_err_mm', nan):.2f} -> "
+                     f"{report['translation_err_mm']:.3f} mm   rotation {ini.get('rotation_err_deg', nan):.3f}"
+                     f" -> {report['rotation_err_deg']:.3f} deg   joint zeros (max) "
+                     f"{ini.get('joint_zero_err_deg_max', nan):.3f} -> {report['joint_zero_err_deg_max']:.3f} deg")
     lines.append(f"mask diff  {ini.get('mask_diff_pct', float('nan')):.3f} -> {report['mask_diff_pct']:.3f} %   "
                  f"(paper: {PAPER['initial']['mask_diff_pct']} -> {PAPER['two_stage']['mask_diff_pct']} %)")
     lines.append(f"depth diff {ini.get('depth_diff_mm', float('nan')):.2f} -> {report['depth_diff_mm']:.2f} mm  "

@@ -161,18 +161,19 @@ class PlayData:
     frames_with_masks: int
 
 
-def load_play(play_mcap: Path, masks_dir: Path, config: DatasetConfig, initial: Calibration,
+def load_play(play_mcap: Path, masks_dir: Path | None, config: DatasetConfig, initial: Calibration,
               joint_lower_rad: dict[str, np.ndarray], n_frames: int = 40, n_heldout: int = 10) -> PlayData:
     """Read the play recording with the initial calibration and pair its frames with their masks.
 
     Joints come out of ``stages.ingest`` mapped with the *initial* encoder zeros; the refinement
     then only adds ``-sign * delta``. ``n_frames`` of the masked frames are chosen spread out in
     joint space for the refinement, up to ``n_heldout`` others for the held-out numbers.
+    ``masks_dir=None``: every frame, with empty masks (for ``calibrate.automask`` to fill).
     """
     from stages.ingest import ingest_episode, scan_episodes
 
     _require_file(play_mcap, "play recording")
-    if not masks_dir.is_dir():
+    if masks_dir is not None and not masks_dir.is_dir():
         raise InputError("masks folder not found (one <colour stamp ns>.png per annotated play frame)",
                          file=masks_dir)
     spans = scan_episodes(play_mcap)
@@ -181,10 +182,13 @@ def load_play(play_mcap: Path, masks_dir: Path, config: DatasetConfig, initial: 
     intr = episodes[0].intrinsics
     for ep in episodes:
         for i in range(ep.n_frames):
-            path = mask_path(masks_dir, int(ep.stamps_ns[i]))
-            if not path.is_file():
-                continue
-            exo, ignore = read_mask(path, ep.rgb.shape[1:3])
+            if masks_dir is None:
+                exo = ignore = np.zeros(ep.rgb.shape[1:3], dtype=bool)
+            else:
+                path = mask_path(masks_dir, int(ep.stamps_ns[i]))
+                if not path.is_file():
+                    continue
+                exo, ignore = read_mask(path, ep.rgb.shape[1:3])
             depth = ep.depth_mm[i].astype(np.float32) / 1000.0
             frames.append(PlayFrame(
                 stamp_ns=int(ep.stamps_ns[i]), depth_m=depth, mask=exo, ignore=ignore,

@@ -35,7 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-report", action="store_true", help="write compare.json only")
     parser.add_argument("--debug", action="store_true", help="tracebacks and debug logging")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.debug else logging.INFO, format="%(message)s")
+    # Our progress lines at INFO; LeRobot's own INFO chatter (one line per decoded video) only with --debug.
+    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="%(message)s")
+    logging.getLogger("compare").setLevel(logging.DEBUG if args.debug else logging.INFO)
     from compare.core import compare_datasets
 
     try:

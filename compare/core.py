@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from compare.c2st import c2st, torch_threads
-from compare.distances import dimension_distance, feature_distances
+from compare.distances import dimension_distance, feature_distances, pair_dims
 from compare.images import (
     DepthAccumulator,
     ImageAccumulator,
@@ -57,27 +57,25 @@ def pair_keys(ka: list[str], kb: list[str]) -> list[tuple[str, str]]:
     return list(zip(ka, kb, strict=False))
 
 
-def paired_columns(a: LoadedDataset, b: LoadedDataset, key: str) -> tuple[np.ndarray, np.ndarray] | None:
-    """``key``'s columns on both sides with dimensions paired by name (or position); None if not comparable."""
+def paired_columns(a: LoadedDataset, b: LoadedDataset, key: str) -> tuple[np.ndarray, np.ndarray, list[str]] | None:
+    """``key``'s columns on both sides, dimensions paired by ``pair_dims``, and their names; None if unpaired."""
     if key not in a.lowdim or key not in b.lowdim:
         return None
-    xa, xb = a.lowdim[key], b.lowdim[key]
-    na, nb = a.names(key), b.names(key)
-    if set(na) == set(nb) and len(set(na)) == len(na):
-        return xa, xb[:, [nb.index(n) for n in na]]
-    if xa.shape[1] == xb.shape[1]:
-        return xa, xb
-    return None
+    pairs = pair_dims(a.names(key), b.names(key))
+    if pairs is None:
+        return None
+    ia, ib, names = zip(*pairs, strict=True)
+    return a.lowdim[key][:, list(ia)], b.lowdim[key][:, list(ib)], list(names)
 
 
 def _lowdim_c2st(a: LoadedDataset, b: LoadedDataset, key: str, seed: int, permutations: int) -> dict[str, Any]:
     cols = paired_columns(a, b, key)
     if cols is None:
-        return {"accuracy": None, "reason": f"{key} missing on one side or of different width"}
+        return {"accuracy": None, "reason": f"{key} missing on one side or no dimensions in common"}
     ra, rb = evenly_spaced(a.n_rows, MAX_LOWDIM_C2ST), evenly_spaced(b.n_rows, MAX_LOWDIM_C2ST)
     res = c2st(cols[0][ra], cols[1][rb], a.episode_index[ra], b.episode_index[rb], seed=seed,
                permutations=permutations)
-    names = a.names(key)
+    names = cols[2]
     res["top_feature_names"] = [names[i] for i in res.get("top_features", []) if i < len(names)]
     return res
 
@@ -109,7 +107,7 @@ def _thumb(img: np.ndarray) -> np.ndarray:
 
 
 def scan_frames(d: LoadedDataset, rows: np.ndarray, rgb: list[str], depth: list[str], box: WorkspaceBox | None,
-                depth_hist_mm: dict[str, tuple[float, float]]) -> SideFrames:
+                depth_hist_mm: dict[str, tuple[tuple[float, float], tuple[float, float]]]) -> SideFrames:
     """One streaming pass: decode each sampled frame once, keep features, statistics and a few thumbnails."""
     t0 = time.perf_counter()
     out = SideFrames(rows=rows)
@@ -119,7 +117,8 @@ def scan_frames(d: LoadedDataset, rows: np.ndarray, rgb: list[str], depth: list[
         out.rgb_feats[key], out.sheet[key], out.rgb_stats[key] = [], [], ImageAccumulator()
     for key in depth:
         out.depth_feats[key], out.sheet[key] = [], []
-        out.depth_stats[key] = DepthAccumulator(range_mm=ranges[key], hist_range_mm=depth_hist_mm[key])
+        out.depth_stats[key] = DepthAccumulator(range_mm=ranges[key], hist_range_mm=depth_hist_mm[key][0],
+                                                box_range_mm=depth_hist_mm[key][1])
     for row, frames in iter_frames(d, rows, rgb + depth):
         for key in rgb:
             img = frames[key]
@@ -131,10 +130,10 @@ def scan_frames(d: LoadedDataset, rows: np.ndarray, rgb: list[str], depth: list[
             dm = frames[key]
             valid = depth_valid(dm, ranges[key])
             in_box = box.mask(dm) if box is not None else None
-            out.depth_feats[key].append(depth_features(dm, valid, depth_hist_mm[key]))
+            out.depth_feats[key].append(depth_features(dm, valid, depth_hist_mm[key][1]))
             out.depth_stats[key].add(dm, valid, in_box)
-            if row in sheet_rows:
-                out.sheet[key].append(_thumb(depth_vis(dm, valid, depth_hist_mm[key][1])))
+            if row in sheet_rows:  # colour scale: the box's far end when there is a box (the scene's depth)
+                out.sheet[key].append(_thumb(depth_vis(dm, valid, depth_hist_mm[key][1][1] * 1.2)))
     out.seconds = time.perf_counter() - t0
     return out
 
@@ -250,15 +249,15 @@ def compare_datasets(a: Any, b: Any, out_dir: str | Path, *, max_frames: int = 4
     rgb_pairs = pair_keys(rgb_keys(da.features), rgb_keys(db.features))
     depth_pairs = pair_keys(depth_keys(da.features), depth_keys(db.features))
     box, box_how = workspace_box(da, db, kin, workspace_margin_m, workspace)
-    # One histogram range per depth pair, shared by both sides (else the histograms do not line up).
-    hist_a: dict[str, tuple[float, float]] = {}
-    hist_b: dict[str, tuple[float, float]] = {}
+    # One histogram range per depth pair, shared by both sides (else the histograms do not line up):
+    # the encodable range for all pixels, the box's depth range for the pixels inside it.
+    hist_a: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {}
+    hist_b: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {}
     for ka, kb in depth_pairs:
-        ra, rb = depth_range_mm(da.features[ka]), depth_range_mm(db.features[kb])
-        top = max(r[1] for r in (ra, rb) if np.isfinite(r[1])) if any(np.isfinite(r[1]) for r in (ra, rb)) else 4000.0
-        if box is not None:
-            top = min(top, float(box.hi[2]) * 1000.0 * 1.2)
-        hist_a[ka] = hist_b[kb] = (0.0, top)
+        tops = [r[1] for r in (depth_range_mm(da.features[ka]), depth_range_mm(db.features[kb])) if np.isfinite(r[1])]
+        full = (0.0, max(tops) if tops else 10_000.0)
+        in_box = (float(box.lo[2]) * 1000.0, float(box.hi[2]) * 1000.0) if box is not None else full
+        hist_a[ka] = hist_b[kb] = (full, in_box)
     with torch_threads(1):
         frames_a = scan_frames(da, sample_rows(da, max_frames), [k for k, _ in rgb_pairs],
                                [k for k, _ in depth_pairs], box, hist_a)

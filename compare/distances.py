@@ -45,11 +45,26 @@ def quantile_table(x: np.ndarray) -> dict[str, float]:
     return {"p01": float(q[0]), "p25": float(q[1]), "median": float(q[2]), "p75": float(q[3]), "p99": float(q[4])}
 
 
-def feature_distances(a: LoadedDataset, b: LoadedDataset) -> dict[str, Any]:
-    """Distances for every low-dim feature both sides have with the same width, dimension by dimension.
+def pair_dims(na: list[str], nb: list[str]) -> list[tuple[int, int, str]] | None:
+    """``(index in A, index in B, name)`` of the dimensions to compare, or None if nothing pairs.
 
-    Dimensions are paired by name when both sides name them identically (order may differ), else by
-    position. Returns ``{"features": {key: {dim_name: {...}}}, "ranking": [...]}`` with the ranking
+    By name when the sides share names (in A's order; a one-arm dataset against a two-arm one
+    compares the shared arm), else by position when the widths agree (names joined with ``|``).
+    """
+    if len(set(na)) == len(na) and len(set(nb)) == len(nb):
+        common = [n for n in na if n in set(nb)]
+        if common:
+            return [(na.index(n), nb.index(n), n) for n in common]
+    if len(na) == len(nb):
+        return [(i, i, na[i] if na[i] == nb[i] else f"{na[i]} | {nb[i]}") for i in range(len(na))]
+    return None
+
+
+def feature_distances(a: LoadedDataset, b: LoadedDataset) -> dict[str, Any]:
+    """Distances for every low-dim feature both sides have, dimension by dimension.
+
+    Dimensions are paired by ``pair_dims`` (shared names, else position). Returns
+    ``{"features": {key: {dim_name: {...}}}, "ranking": [...], "skipped": {...}}`` with the ranking
     sorted by the unit-free ``w1_norm`` (most different first).
     """
     features: dict[str, Any] = {}
@@ -59,13 +74,9 @@ def feature_distances(a: LoadedDataset, b: LoadedDataset) -> dict[str, Any]:
         if key not in b.lowdim:
             continue
         xa, xb = a.lowdim[key], b.lowdim[key]
-        na, nb = a.names(key), b.names(key)
-        if set(na) == set(nb) and len(set(na)) == len(na):
-            pairs = [(i, nb.index(name), name) for i, name in enumerate(na)]
-        elif xa.shape[1] == xb.shape[1]:
-            pairs = [(i, i, na[i] if na[i] == nb[i] else f"{na[i]} | {nb[i]}") for i in range(xa.shape[1])]
-        else:
-            skipped[key] = f"{xa.shape[1]} dims vs {xb.shape[1]}"
+        pairs = pair_dims(a.names(key), b.names(key))
+        if pairs is None:
+            skipped[key] = f"{xa.shape[1]} dims vs {xb.shape[1]}, no names in common"
             continue
         per_dim = {}
         for ia, ib, name in pairs:

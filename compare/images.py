@@ -112,8 +112,9 @@ class ImageAccumulator:
 class DepthAccumulator:
     """Fixed-size running statistics of one side's depth frames (valid pixels, depth inside the box)."""
 
-    range_mm: tuple[float, float]
-    hist_range_mm: tuple[float, float]
+    range_mm: tuple[float, float]  # encodable range: readings at either end are invalid
+    hist_range_mm: tuple[float, float]  # histogram of all valid pixels
+    box_range_mm: tuple[float, float]  # histogram of the valid pixels inside the workspace box
     valid_fraction: list[float] = field(default_factory=list)
     box_fraction: list[float] = field(default_factory=list)
     hist_all: np.ndarray = field(default_factory=lambda: np.zeros(DEPTH_BINS))
@@ -129,18 +130,18 @@ class DepthAccumulator:
         if in_box is not None:
             inside = valid & in_box
             self.box_fraction.append(float(inside.mean()))
-            self.hist_box += np.histogram(depth_mm[inside], bins=DEPTH_BINS, range=self.hist_range_mm)[0]
+            self.hist_box += np.histogram(depth_mm[inside], bins=DEPTH_BINS, range=self.box_range_mm)[0]
 
     def summary(self) -> dict[str, Any]:
-        edges = np.linspace(*self.hist_range_mm, DEPTH_BINS + 1)
         return {
             "frames": len(self.valid_fraction),
             "encodable_range_mm": [self.range_mm[0], self.range_mm[1] if np.isfinite(self.range_mm[1]) else None],
             "valid_fraction": _quantiles(np.asarray(self.valid_fraction)),
             "in_box_fraction": _quantiles(np.asarray(self.box_fraction)) if self.box_fraction else None,
             "median_depth_mm": _quantiles(np.asarray(self.median_mm)),
-            "hist_edges_mm": edges.tolist(),
+            "hist_all_edges_mm": np.linspace(*self.hist_range_mm, DEPTH_BINS + 1).tolist(),
             "hist_all": (self.hist_all / max(self.hist_all.sum(), 1)).tolist(),
+            "hist_box_edges_mm": np.linspace(*self.box_range_mm, DEPTH_BINS + 1).tolist(),
             "hist_box": (self.hist_box / max(self.hist_box.sum(), 1)).tolist() if self.box_fraction else None,
         }
 

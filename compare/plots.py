@@ -73,7 +73,8 @@ def c2st_figure(c2st: dict[str, dict[str, Any]], path: Path) -> Path:
         ax.text(1.01, i, f"{acc:.2f} [{lo:.2f}, {hi:.2f}]", va="center", fontsize=8)
     ax.axvline(0.5, color="k", ls="--", lw=1)
     ax.set_yticks(range(len(names)), names)
-    ax.set_xlim(0.3, 1.0)
+    lowest = min((c2st[n]["ci95"][0] for n in names), default=0.5)
+    ax.set_xlim(min(0.3, lowest - 0.05), 1.0)
     ax.set_xlabel("held-out accuracy telling A from B (0.5 = indistinguishable)")
     return _save(fig, path)
 
@@ -168,15 +169,17 @@ def consistency_figure(ca: dict[str, Any] | None, cb: dict[str, Any] | None, lab
              if c and c.get("comparable")]
     if not sides:
         return None
-    names = sides[0][0]["names"]
+    # Union of both sides' dimension names (the sides may have different arms), in first-seen order.
+    names = list(dict.fromkeys(n for c, _, _ in sides for n in c["names"]))
     fig = Figure(figsize=(10, 2.8))
     ax = fig.add_subplot()
     width = 0.8 / len(sides)
-    x = np.arange(len(names))
     for k, (c, color, label) in enumerate(sides):
-        ax.bar(x + k * width, np.maximum(c["mae_next"], 1e-9), width, color=color, label=f"{label}: |a[t]-s[t+1]|")
-        ax.scatter(x + k * width, np.maximum(c["mae_current"], 1e-9), color="k", marker="_", s=60,
+        x = np.array([names.index(n) for n in c["names"]]) + k * width
+        ax.bar(x, np.maximum(c["mae_next"], 1e-9), width, color=color, label=f"{label}: |a[t]-s[t+1]|")
+        ax.scatter(x, np.maximum(c["mae_current"], 1e-9), color="k", marker="_", s=60,
                    label="|a[t]-s[t]| (reference)" if k == 0 else None)
+    x = np.arange(len(names))
     ax.set_yscale("log")
     ax.set_xticks(x + 0.4 - width / 2, names, rotation=60, ha="right", fontsize=7)
     ax.set_ylabel("mean abs error", fontsize=8)
@@ -213,9 +216,10 @@ def depth_figure(sa: Any, sb: Any, labels: tuple[str, str], path: Path) -> Path:
     _overlay_hist(ax, np.asarray(sa.valid_fraction), np.asarray(sb.valid_fraction), labels, n=25)
     ax.set_xlabel("valid-pixel fraction per frame", fontsize=8)
     ax.legend(fontsize=7)
-    edges = np.linspace(*sa.hist_range_mm, len(sa.hist_all) + 1)
-    centres = 0.5 * (edges[1:] + edges[:-1])
-    for k, (attr, title) in enumerate((("hist_all", "all valid pixels"), ("hist_box", "inside workspace box"))):
+    panels = (("hist_all", sa.hist_range_mm, "all valid pixels"), ("hist_box", sa.box_range_mm, "inside workspace box"))
+    for k, (attr, hist_range, title) in enumerate(panels):
+        edges = np.linspace(*hist_range, len(getattr(sa, attr)) + 1)
+        centres = 0.5 * (edges[1:] + edges[:-1])
         ax = fig.add_subplot(1, 3, 2 + k)
         for acc, color, label in ((sa, COLOR_A, labels[0]), (sb, COLOR_B, labels[1])):
             h = getattr(acc, attr)

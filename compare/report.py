@@ -111,6 +111,7 @@ def write_report(result: dict[str, Any], out_dir: Path, frames_a: Any, frames_b:
         f"{result['a']['frames_sampled']} frames decoded) · B = <code>{_e(result['b']['source'])}</code> "
         f"({result['b']['rows_read']} rows read, {result['b']['frames_sampled']} frames decoded)</p>",
     ]
+    parts += _section_summary(result)
     parts += _section_gap(result, out_dir, fig_dir)
     parts += _section_schema(result)
     parts += _section_episodes(result, labels, out_dir, fig_dir)
@@ -125,6 +126,33 @@ def write_report(result: dict[str, Any], out_dir: Path, frames_a: Any, frames_b:
     return path
 
 
+def _section_summary(result: dict[str, Any]) -> list[str]:
+    """Three lines a reader can stop after: the gap per modality, the most different dims, the schema."""
+    gaps = []
+    for name in ("image", "depth", "state", "action"):
+        res = result["c2st"][name]
+        if res.get("accuracy") is not None:
+            gaps.append(f"{name} {res['accuracy']:.2f} ({verdict(res)[0].split(' (')[0]})")
+    top = [f"{r['feature'].split('.')[-1]}/{r['dim']} ({_num(r['w1_norm'], 2)} σ)" for r in result["top_distances"]
+           if r["feature"] != "action"][:3]
+    diffs = result["schema"]["differences"]
+    items = [f"<li><b>Domain gap</b> (classifier accuracy, 0.5 = indistinguishable): {_e('; '.join(gaps) or '–')}</li>",
+             f"<li><b>Most different dimensions</b>: {_e(', '.join(top) or '–')}</li>",
+             f"<li><b>Schema</b>: {_e('; '.join(diffs[:4]) + (' …' if len(diffs) > 4 else '')) if diffs else 'same'}"
+             "</li>"]
+    return ["<ul>" + "".join(items) + "</ul>"]
+
+
+def _p_text(res: dict[str, Any]) -> str:
+    """The permutation p-value, shown as a bound when it is the smallest the test can give."""
+    p, perms = res.get("p_value"), res.get("permutations") or 0
+    if p is None:
+        return "–"
+    if perms and p <= 1.0 / (perms + 1) + 1e-12:
+        return f"≤ {_num(p, 2)}"
+    return _num(p, 3)
+
+
 def _section_gap(result: dict[str, Any], out_dir: Path, fig_dir: Path) -> list[str]:
     rows, classes = [], []
     for name, what in (("image", "colour frames"), ("depth", "depth frames"), ("state", "observation state"),
@@ -135,7 +163,7 @@ def _section_gap(result: dict[str, Any], out_dir: Path, fig_dir: Path) -> list[s
         units = "/".join(sorted(set(res["split"].values()))) if res.get("split") else ""
         n_txt = f"{res['n_test']} frames, {res['folds']} folds by {units}" if res.get("n_test") else "–"
         rows.append([name, what, res.get("accuracy"), f"[{_num(ci[0])}, {_num(ci[1])}]" if ci else "–", n_txt,
-                     res.get("p_value"), text])
+                     _p_text(res), text])
         classes.append(cls)
     out = ["<h2>Domain gap (classifier two-sample test)</h2>",
            "<p class='note'>A logistic-regression classifier on cheap per-frame features (and their squares) is "

@@ -123,7 +123,7 @@ class TreeKinematics:
     def link_poses(self, values: np.ndarray) -> dict[str, np.ndarray]:
         """(..., n_inputs) joint values -> {link: (..., 4, 4) T_base_link} as float64 arrays."""
         with torch.no_grad():
-            poses = self.link_poses_torch(torch.as_tensor(np.asarray(values, dtype=np.float64)))
+            poses = self.link_poses_torch(torch.from_numpy(np.array(values, dtype=np.float64)))
         return {name: T.numpy() for name, T in poses.items()}
 
 
@@ -225,7 +225,7 @@ class ArmKinematics:
     def tcp_pose(self, q_rad: np.ndarray) -> np.ndarray:
         """(N, 7) joint angles (rad) -> (N, 4, 4) T_base_tcp (float64)."""
         with torch.no_grad():
-            return self.tcp_pose_torch(torch.as_tensor(np.asarray(q_rad, dtype=np.float64))).numpy()
+            return self.tcp_pose_torch(torch.from_numpy(np.array(q_rad, dtype=np.float64))).numpy()
 
     def _inputs_torch(self, q: torch.Tensor, gripper_width_m: torch.Tensor | None) -> torch.Tensor:
         q = torch.as_tensor(q, dtype=DTYPE)
@@ -246,6 +246,6 @@ class ArmKinematics:
     def link_poses(self, q_rad: np.ndarray, gripper_width_m: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """(N, 7) joints (rad), (N,) gripper opening (m; None = closed) -> {link: (N, 4, 4) T_base_link}."""
         with torch.no_grad():
-            width = None if gripper_width_m is None else torch.as_tensor(np.asarray(gripper_width_m, np.float64))
-            poses = self.link_poses_torch(torch.as_tensor(np.asarray(q_rad, dtype=np.float64)), width)
+            width = None if gripper_width_m is None else torch.from_numpy(np.array(gripper_width_m, np.float64))
+            poses = self.link_poses_torch(torch.from_numpy(np.array(q_rad, dtype=np.float64)), width)
         return {name: T.numpy() for name, T in poses.items()}

@@ -50,6 +50,7 @@ class RunReport:
     episodes: list[EpisodeRecord] = field(default_factory=list)
     stages: dict[str, StageTiming] = field(default_factory=dict)
     depth_px_beyond_range: int = 0
+    qa: list[dict[str, Any]] = field(default_factory=list)  # per episode: QA video and contact sheet paths
 
     @property
     def frames_in(self) -> int:
@@ -100,6 +101,7 @@ class RunReport:
                               "fps": None if t.fps is None else round(t.fps, 2)}
                        for name, t in self.stages.items()},
             "episodes": [asdict(e) for e in self.episodes],
+            "qa": self.qa,
         }
 
     def summary_lines(self) -> list[str]:
@@ -115,6 +117,8 @@ class RunReport:
             lines.append("  drops: " + ", ".join(f"{k} {v}" for k, v in sorted(drops.items())))
         for e in self.rejected:
             lines.append(f"  rejected {e.label}: {'; '.join(e.reasons)}")
+        if self.qa:
+            lines.append(f"  QA (input | masks | adapted): {self.output}/qa/ ({len(self.qa)} videos + contact sheets)")
         return lines
 
     def to_text(self) -> str:

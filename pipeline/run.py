@@ -67,6 +67,7 @@ class AdaptOptions:
     visual: str = "passthrough"
     encoder_threads: int | None = None
     quiet: bool = False
+    qa: bool = True  # per kept episode: qa/episode_<k>.mp4 (input | masks | adapted) and a contact sheet
 
 
 # ── inputs and output checks ────────────────────────────────────────
@@ -141,11 +142,12 @@ class EpisodeSink:
 
     def __init__(self, spec: PipelineSpec, graphs: Sequence[EpisodeGraph], cache: StageCache, report: RunReport,
                  root: Path, repo_id: str, config: DatasetConfig, encoder_threads: int | None,
-                 log: IO[str] | None) -> None:
+                 log: IO[str] | None, qa_dir: Path | None = None) -> None:
         self.spec, self.graphs, self.cache, self.report = spec, graphs, cache, report
         self.root, self.repo_id, self.config = root, repo_id, config
         self.encoder_threads = encoder_threads
         self.log = log
+        self.qa_dir = qa_dir
         self.done: dict[int, dict[str, StageResult]] = {g.source.index: {} for g in graphs}
         self.n_stages = len(spec.stages)
         self.next = 0
@@ -190,7 +192,8 @@ class EpisodeSink:
             self._print(f"[{'write':<15} {src.index + 1:>3}/{len(self.graphs)}] {src.label}: rejected "
                         f"({'; '.join(rec.reasons)})")
             return
-        ep = episode_to_write(ingested, self._value(graph, "pose"), self._value(graph, "visual"), verdict)
+        visual = self._value(graph, "visual")
+        ep = episode_to_write(ingested, self._value(graph, "pose"), visual, verdict)
         if ep.n_frames < MIN_EPISODE_FRAMES:
             rec.reasons = [f"{ep.n_frames} frame(s) left after sampling; a LeRobot episode needs "
                            f"{MIN_EPISODE_FRAMES}"]
@@ -212,6 +215,21 @@ class EpisodeSink:
         timing.frames += written.frames
         self._print(f"[{'write':<15} {src.index + 1:>3}/{len(self.graphs)}] {src.label}: {written.frames} frames, "
                     f"{written.seconds:.2f} s -> episode {written.episode_index}")
+        if self.qa_dir is not None and visual is not None and visual.human_mask is not None:
+            self._write_qa(written.episode_index, ingested, visual)
+
+    def _write_qa(self, episode_index: int, ingested: Any, visual: Any) -> None:
+        """The episode's QA video and contact sheet (every ingested frame, before keyframe sampling)."""
+        from fidelity.qa import EpisodeQA
+
+        qa = EpisodeQA(self.qa_dir, f"episode_{episode_index:03d}", fps=self.report.fps or 10,
+                       n_frames=visual.rgb.shape[0])
+        for i in range(visual.rgb.shape[0]):
+            robot = None if visual.robot_mask is None else visual.robot_mask[i]
+            qa.add(i, ingested.rgb[i], visual.rgb[i], visual.human_mask[i], robot, visual.depth_mm[i])
+        video, sheet = qa.close()
+        self.report.qa.append({"episode": episode_index, "video": str(video.relative_to(self.qa_dir.parent)),
+                               "sheet": str(sheet.relative_to(self.qa_dir.parent))})
 
     def _open(self, ingested: Any, hw: tuple[int, int]) -> None:
         fps = output_fps(self.config, ingested.stamps_ns)
@@ -305,7 +323,7 @@ def adapt(dataset: str | Path, out: str | Path, options: AdaptOptions | None = N
             graphs = build_episode_graphs(spec, ctx, cache, sources, forced)
             root = staging / "dataset"
             sink = EpisodeSink(spec, graphs, cache, report, root, repo_id, config, opts.encoder_threads,
-                               None if opts.quiet else log)
+                               None if opts.quiet else log, qa_dir=root / "qa" if opts.qa else None)
             ex.run([g.tasks for g in graphs], sink.on_result)
         finally:
             if own:

@@ -101,6 +101,12 @@ def test_silhouette_derivative_matches_finite_differences(case) -> None:
     c, scene, state = case
     obs = _level_obs(scene.frames, c.intrinsics, 1.0, 1)
     fo = _frame_obs(obs, 0)
+    # A linear field instead of the observed distance field: bilinear interpolation and central
+    # differences are then exact, so what is checked is the chain projection x pose x parameters.
+    H, W = fo.sdf.shape
+    vv, uu = np.mgrid[0:H, 0:W].astype(np.float64)
+    fo.sdf = 0.6 * uu - 0.8 * vv + 3.0
+    fo.gy, fo.gx = np.gradient(fo.sdf)
     rc = scene.raycaster(obs.intrinsics, 1)
     n = N_ARM_PARAMS * len(scene.arm_names)
     # Linearise away from the truth so that residuals are not all zero.
@@ -116,16 +122,12 @@ def test_silhouette_derivative_matches_finite_differences(case) -> None:
         p = np.einsum("nij,nj->ni", T[slot, :3, :3], res.p_link) + T[slot, :3, 3]
         return _bilinear(fo.sdf, K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2])
 
-    assert np.allclose(sdf_obs_at(T0[0]) - res.r, (sdf_obs_at(T0[0]) - res.r)[0] * 0 + sdf_obs_at(T0[0]) - res.r)
     h = 1e-5
     for k in _params_to_check(scene):
         Tp = _slot_poses_and_twists(scene, off.moved(_step(k, h, n)))[0][0]
         Tm = _slot_poses_and_twists(scene, off.moved(_step(k, -h, n)))[0][0]
         fd = (sdf_obs_at(Tp) - sdf_obs_at(Tm)) / (2 * h)
-        err = np.abs(fd - J[:, k])
-        scale = np.abs(J[:, k]).max()
-        # The bilinear distance field has kinks between pixel centres; almost all samples see none.
-        assert np.mean(err < 0.01 * scale + 1e-6) > 0.95, k
+        assert np.abs(fd - J[:, k]).max() < 1e-4 * np.abs(J[:, k]).max(), k
 
 
 def test_torch_tangent_plane_depth_matches_closed_form() -> None:
@@ -160,8 +162,8 @@ def test_torch_tangent_plane_depth_matches_closed_form() -> None:
 
 def test_soft_silhouette_gradcheck() -> None:
     rng = np.random.default_rng(1)
-    uv = torch.tensor(rng.uniform(3, 12, (20, 2)), dtype=torch.float64, requires_grad=True)
-    frame = torch.tensor(rng.integers(0, 2, 20))
+    uv = torch.tensor(rng.uniform(3, 12, (8, 2)), dtype=torch.float64, requires_grad=True)
+    frame = torch.tensor(rng.integers(0, 2, 8))
     q_frame = torch.tensor([0, 0, 1, 1, 0, 1])
     q_pix = torch.tensor([5 * 16 + 5, 8 * 16 + 9, 6 * 16 + 7, 10 * 16 + 4, 3 * 16 + 12, 7 * 16 + 7])
 

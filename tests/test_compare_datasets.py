@@ -13,6 +13,8 @@ from compare import compare_datasets
 from compare.__main__ import main
 from compare.synthetic import Domain, write_synthetic_dataset
 
+pytestmark = pytest.mark.slow  # builds three small video datasets (a few seconds) and compares them
+
 EPISODES, FRAMES = 8, 20
 SHIFTED = "left_tcp_z_m"
 EXTRA = "observation.extra"
@@ -132,3 +134,12 @@ def test_cli_and_episode_limit(datasets: dict[str, Path], tmp_path: Path, capsys
     assert doc["a"]["frames_sampled"] == 40
     assert "observation.extra: only in B" in capsys.readouterr().out
     assert main([str(tmp_path / "missing"), str(datasets["ref"]), "--out", str(out)]) == 2
+
+
+def test_accepts_open_dataset_objects(datasets: dict[str, Path], tmp_path: Path) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("local/ref", root=datasets["ref"], episodes=[0, 2, 4])
+    res = compare_datasets(ds, datasets["same"], tmp_path, report=False, max_frames=30, permutations=2)
+    assert res["a"]["rows_read"] == 3 * FRAMES and res["episodes"]["a"]["episodes_read"] == 3
+    assert res["c2st_image_acc"] is not None and (tmp_path / "compare.json").is_file()

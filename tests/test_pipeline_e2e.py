@@ -59,7 +59,8 @@ def test_adapt_end_to_end(dataset: Path, tmp_path: Path) -> None:
     before = _input_hashes(dataset)
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, "-m", "pipeline", "adapt", str(dataset), str(out), "--workers", "0",
-                           "--repo-id", "me/e2e"], capture_output=True, text=True, cwd=REPO_ROOT, timeout=600)
+                           "--repo-id", "me/e2e", "--visual", "passthrough"],
+                          capture_output=True, text=True, cwd=REPO_ROOT, timeout=600)
     assert proc.returncode == 0, proc.stderr
     assert _input_hashes(dataset) == before
     assert "wrote " in proc.stderr and "[ingest" in proc.stderr
