@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -52,9 +52,12 @@ class LMOptions:
 
     beta: float = 5.0  # silhouette term weight against the depth term
     depth_sigma_m: float = 0.004  # Huber scale of depth residuals (about the sensor noise at 1 m)
-    contour_sigma_px: float = 0.5  # Huber scale of silhouette residuals
+    contour_sigma_px: float = 0.5  # Huber scale of silhouette residuals (full-resolution pixels)
     levels: tuple[tuple[float, int], ...] = ((0.5, 8), (1.0, 10))  # (image scale, max iterations)
     point_strides: tuple[int, ...] = (4, 1)  # surface-sample thinning per level
+    coarse_sigma_factor: float = 4.0  # Huber scales x this on all but the last level
+    # (a 20 mm start puts most residuals far beyond the final scales, where Huber's IRLS weights
+    # shrink every step; wide scales first let Gauss-Newton take full steps)
     band_px: float = 1.5  # samples this close to the rendered outline give silhouette residuals
     max_contour_points: int = 3000  # per frame (evenly thinned beyond)
     depth_erode_px: int = 1
@@ -390,7 +393,12 @@ def refine_lm(scene: CalibrationScene, initial: Calibration, intrinsics: CameraI
     state = _State(initial, scene.arm_names)
     history: list[dict[str, float]] = []
     step_no = 0
-    for li, ((scale, iters), stride) in enumerate(zip(options.levels, options.point_strides, strict=True)):
+    base_options = options
+    for li, ((scale, iters), stride) in enumerate(zip(base_options.levels, base_options.point_strides, strict=True)):
+        wide = base_options.coarse_sigma_factor if li < len(base_options.levels) - 1 else 1.0
+        # contour residuals are in this level's pixels: the same scale in full-resolution pixels
+        options = replace(base_options, depth_sigma_m=base_options.depth_sigma_m * wide,
+                          contour_sigma_px=base_options.contour_sigma_px * wide * scale)
         obs = _level_obs(scene.frames, intrinsics, scale, options.depth_erode_px)
         fobs = [_frame_obs(obs, f) for f in range(len(scene.frames))]
         lam = options.lambda_init

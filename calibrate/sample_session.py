@@ -123,8 +123,13 @@ def _encoder_row(calibration: Calibration, arms: list[str], q: dict[str, np.ndar
     return names, np.concatenate(cols)
 
 
-def write_calibration_session(dataset_dir: str | Path, seed: int | None = None) -> dict:
-    """Write the session into ``dataset_dir`` (a sample folder); returns what was injected."""
+def write_calibration_session(dataset_dir: str | Path, seed: int | None = None, short: bool = False) -> dict:
+    """Write the session into ``dataset_dir`` (a sample folder); returns what was injected.
+
+    ``short``: 4 s of play and 6 board frames (for tests).
+    """
+    play_s = 4.0 if short else PLAY_S
+    board_frames = 6 if short else BOARD_FRAMES
     t_start = time.perf_counter()
     root = Path(dataset_dir)
     gt_dir = root / "ground_truth"
@@ -181,7 +186,7 @@ def write_calibration_session(dataset_dir: str | Path, seed: int | None = None) 
     depth_board = np.where(on_board, z_board, clean.depth_m).astype(np.float32)
     normal_board = np.where(on_board[..., None], -n.astype(np.float32), clean.normal_camera)
     t0 = timing.SESSION_START_NS - int(600e9)
-    stamps = timing.jittered_stamps_ns(t0, t0 + int((BOARD_FRAMES - 0.5) / timing.CAMERA_RATE_HZ * 1e9),
+    stamps = timing.jittered_stamps_ns(t0, t0 + int((board_frames - 0.5) / timing.CAMERA_RATE_HZ * 1e9),
                                        timing.CAMERA_RATE_HZ, timing.CAMERA_JITTER_S, _rng(seed, _RNG_BOARD, 1))
     with RecordingWriter(out / "board.mcap", encoding="cdr") as w:
         for i, stamp in enumerate(stamps):
@@ -207,21 +212,21 @@ def write_calibration_session(dataset_dir: str | Path, seed: int | None = None) 
 
     # -- play recording ------------------------------------------------------------------------
     prng = _rng(seed, _RNG_PLAY)
-    n_keys = int(np.ceil(PLAY_S / PLAY_KEY_S)) + 1
+    n_keys = int(np.ceil(play_s / PLAY_KEY_S)) + 1
     tracks, widths = {}, {}
     for arm in arms:
         keys = _play_keys(kin, scene.T_world_base[arm], n_keys, prng)
-        tracks[arm] = KeyTrack(np.linspace(0.0, PLAY_S, len(keys)), keys)
-        widths[arm] = KeyTrack(np.linspace(0.0, PLAY_S, len(keys)), prng.uniform(0.0, 0.1, (len(keys), 1)))
+        tracks[arm] = KeyTrack(np.linspace(0.0, play_s, len(keys)), keys)
+        widths[arm] = KeyTrack(np.linspace(0.0, play_s, len(keys)), prng.uniform(0.0, 0.1, (len(keys), 1)))
     t0 = timing.SESSION_START_NS - int(400e9)
     lead = int(0.15e9)
-    cam_ns = timing.jittered_stamps_ns(t0 + lead, t0 + lead + int(PLAY_S * 1e9), timing.CAMERA_RATE_HZ,
+    cam_ns = timing.jittered_stamps_ns(t0 + lead, t0 + lead + int(play_s * 1e9), timing.CAMERA_RATE_HZ,
                                        timing.CAMERA_JITTER_S, _rng(seed, _RNG_PLAY, 1))
-    enc_ns = timing.jittered_stamps_ns(t0, t0 + 2 * lead + int(PLAY_S * 1e9), timing.ENCODER_RATE_HZ,
+    enc_ns = timing.jittered_stamps_ns(t0, t0 + 2 * lead + int(play_s * 1e9), timing.ENCODER_RATE_HZ,
                                        timing.ENCODER_JITTER_S, _rng(seed, _RNG_PLAY, 2))
 
     def t_of(ns: np.ndarray) -> np.ndarray:
-        return np.clip((np.asarray(ns) - t0 - lead) / 1e9, 0.0, PLAY_S)
+        return np.clip((np.asarray(ns) - t0 - lead) / 1e9, 0.0, play_s)
 
     events = [(int(s) + JOINT_LATENCY_NS, "joints", i) for i, s in enumerate(enc_ns)]
     events += [(int(s) + IMAGE_LATENCY_NS, "frame", i) for i, s in enumerate(cam_ns)]
@@ -273,7 +278,7 @@ def write_calibration_session(dataset_dir: str | Path, seed: int | None = None) 
               "injected": {"board_mount_translation_mm": INJECTED_TRANSLATION_M * 1000,
                            "board_mount_rotation_deg": float(np.degrees(INJECTED_ROTATION_RAD)),
                            "jig_joint_offset_deg": float(np.degrees(INJECTED_JIG_RAD))},
-              "arms": injected, "board_frames": BOARD_FRAMES, "zero_pose_readings": int(len(zero_ns)),
+              "arms": injected, "board_frames": board_frames, "zero_pose_readings": int(len(zero_ns)),
               "play_frames": int(len(cam_ns)), "masks": "exact visible-exoskeleton masks; hands = 128 (ignore)",
               "seconds": round(time.perf_counter() - t_start, 2)}
     (gt_dir / "calibration_session.json").write_text(json.dumps(record, indent=2) + "\n")
@@ -284,8 +289,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m calibrate.sample_session", description=__doc__.split("\n\n")[0])
     p.add_argument("dataset", type=Path, help="a folder written by `python -m sample --out`")
     p.add_argument("--seed", type=int, default=None, help="the sample's seed (default: ground_truth/info.json)")
+    p.add_argument("--short", action="store_true", help="4 s of play, 6 board frames (for tests)")
     args = p.parse_args(argv)
-    rec = write_calibration_session(args.dataset, args.seed)
+    rec = write_calibration_session(args.dataset, args.seed, short=args.short)
     print(f"wrote {args.dataset / 'calibration'}: {rec['board_frames']} board frames, {rec['zero_pose_readings']} "
           f"zero-pose readings, {rec['play_frames']} play frames in {rec['seconds']:.1f} s", file=sys.stderr)
     return 0

@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="visual stage: adapt (default; stages.visual: human and exoskeleton removed, robot "
                         "rendered in with a z-test, depth adapted) or passthrough (recorded frames, for ablations)")
     a.add_argument("--quiet", action="store_true", help="no progress lines, no summary")
+    a.add_argument("--visual-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a visual-adaptor option (dataset.yaml `visual:` section), e.g. refine=mask-only, "
+                        "masks.segmenter=mediapipe, depth.denoise=true; repeatable")
     a.add_argument("--no-qa", action="store_true", help="skip the per-episode QA videos and contact sheets")
 
     p = sub.add_parser("push", parents=[common], help="upload a converted dataset to the Hugging Face Hub",
@@ -91,7 +94,8 @@ def _adapt(args: argparse.Namespace) -> int:
     opts = AdaptOptions(
         workers=args.workers, scheduler=args.scheduler, overwrite=args.overwrite, salvage=args.salvage,
         repo_id=args.repo_id, stages=_stage_list(args.stages), from_stage=args.from_stage,
-        cache_dir=args.cache_dir, use_cache=not args.no_cache, visual=args.visual, quiet=args.quiet, qa=not args.no_qa,
+        cache_dir=args.cache_dir, use_cache=not args.no_cache, visual=args.visual, quiet=args.quiet,
+        qa=not args.no_qa, visual_options=tuple(args.visual_set),
     )
     if args.workers is not None and args.workers < 0:
         raise InputError(f"expected 0 or more, got {args.workers}", key="--workers")

@@ -156,9 +156,10 @@ def passthrough_stage(ctx: RunContext, source: EpisodeSource, ingested: Any) -> 
 
 
 def adapt_visual_stage(ctx: RunContext, source: EpisodeSource, ingested: Any) -> Any:
-    from stages.visual import visual_episode
+    from stages.visual import VisualConfig, visual_episode
 
-    return visual_episode(ingested, ctx.config, ctx.calibration, reference=reference_scene(ctx))
+    return visual_episode(ingested, ctx.config, ctx.calibration, reference=reference_scene(ctx),
+                          visual=VisualConfig.from_dict(ctx.options.get("visual_config")))
 
 
 def filter_stage(ctx: RunContext, source: EpisodeSource, ingested: Any, pose: Any) -> Any:

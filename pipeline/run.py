@@ -67,6 +67,7 @@ class AdaptOptions:
     visual: str = "passthrough"
     encoder_threads: int | None = None
     quiet: bool = False
+    visual_options: tuple[str, ...] = ()  # KEY=VALUE overrides of the dataset.yaml `visual:` section
     qa: bool = True  # per kept episode: qa/episode_<k>.mp4 (input | masks | adapted) and a contact sheet
 
 
@@ -110,6 +111,30 @@ def project_version() -> str:
             if commit:
                 version += f"+g{commit}" + (".dirty" if dirty else "")
     return version
+
+
+def visual_config(config: DatasetConfig, overrides: Sequence[str]) -> dict[str, Any]:
+    """The visual adaptor's options: dataset.yaml's ``visual:`` mapping, then ``KEY=VALUE`` overrides.
+
+    Dotted keys reach nested options (``masks.exo_dilate_px=4``); values parse as YAML scalars
+    (``refine=mask-only``, ``depth.denoise=true``). Checked here, so a typo fails before any work.
+    """
+    import yaml
+
+    from stages.visual import VisualConfig
+
+    merged: dict[str, Any] = dict(config.extra.get("visual") or {})
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise InputError(f"expected KEY=VALUE, got {item!r}", key="--visual-set")
+        value = yaml.safe_load(raw)
+        *parents, leaf = key.split(".")
+        node = merged
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return VisualConfig.from_dict(merged).to_dict()
 
 
 def jsonable(obj: Any) -> Any:
@@ -295,6 +320,7 @@ def adapt(dataset: str | Path, out: str | Path, options: AdaptOptions | None = N
         hashes = {f: cache.file_sha256(f) for f in files}
         ctx = RunContext(dataset_root=dataset, config=config, calibration=calibration, salvage=opts.salvage,
                          options={"visual": opts.visual,
+                                  "visual_config": visual_config(config, opts.visual_options),
                                   "reference_sha256": hashes.get(paths.reference_mcap) if paths.reference_mcap
                                   else None})
         report = RunReport(output=str(out), repo_id=repo_id, cache_dir=str(cache_dir) if opts.use_cache else None)

@@ -120,3 +120,21 @@ def test_push_refuses_bad_input_before_touching_the_hub(tiny_dataset: Path, tmp_
         assert main(["push", str(tmp_path / "empty"), "me/cups"]) == EXIT_INPUT_ERROR
         assert "no meta/info.json" in one_error_line(capsys)
     hf.assert_not_called()
+
+
+def test_visual_options_merge_yaml_and_overrides_and_reject_typos() -> None:
+    from dataclasses import replace
+
+    from pipeline.run import visual_config
+    from schemas.config import DatasetConfig
+
+    cfg = DatasetConfig(task="t", robot_urdf="builtin:rizon4", arms={}, exoskeleton_urdf="builtin:airexo2",
+                        extra={"visual": {"refine": "none", "masks": {"exo_dilate_px": 7}}})
+    merged = visual_config(cfg, ["refine=mask-only", "depth.denoise=true"])
+    assert merged["refine"] == "mask-only"  # the override wins over dataset.yaml
+    assert merged["masks"]["exo_dilate_px"] == 7  # dataset.yaml kept where not overridden
+    assert merged["depth"]["denoise"] is True
+    with pytest.raises(InputError, match="unknown visual option 'refien'"):
+        visual_config(replace(cfg, extra={}), ["refien=none"])
+    with pytest.raises(InputError, match="KEY=VALUE"):
+        visual_config(cfg, ["refine"])
