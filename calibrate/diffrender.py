@@ -28,6 +28,10 @@ two CPU cores we need something cheaper that still has the right fixed point.
 Everything differentiable (FK with ``kinematics.chain.ArmKinematics.link_poses_torch``, the
 camera transform, projection, splats, tangent planes) is plain PyTorch, so gradients reach
 ``T_camera_base`` (translation and 6D rotation) and the encoder-zero offsets of every joint.
+That is the Adam path (``calibrate.refine``). The default optimiser (``calibrate.lm``) uses the
+same exact forward pass and tangent-plane depth, in closed form, and replaces the splat surrogate
+by a distance-field residual along the rendered outline, which is a least-squares residual
+(Gauss-Newton needs one) with the same unbiased fixed point and a much wider basin.
 """
 
 from __future__ import annotations

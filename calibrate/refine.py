@@ -151,7 +151,6 @@ class CalibParams(torch.nn.Module):
 
     def T_camera_base(self, arm: str) -> torch.Tensor:
         T = torch.eye(4, dtype=DTYPE)
-        T = T.clone()
         T[:3, :3] = rotation_from_6d_torch(self.rot6d[arm])
         T[:3, 3] = self._t0[arm] + self.delta_t[arm]
         return T
