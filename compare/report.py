@@ -84,6 +84,8 @@ def verdict(res: dict[str, Any]) -> tuple[str, str]:
         return f"not computed: {res.get('reason', '')}", ""
     lo, hi = res["ci95"]
     if lo <= 0.5 <= hi:
+        if acc >= 0.65:  # a wide interval (few episodes), not evidence that the sides agree
+            return "inconclusive (high accuracy, but too few episodes for the interval to exclude 0.5)", "warn"
         return "indistinguishable (interval contains 0.5)", "ok"
     if acc < 0.65:
         return "small but detectable gap", "warn"
@@ -333,10 +335,11 @@ def _section_images(result: dict[str, Any], frames_a: Any, frames_b: Any, labels
         out.append(f"<h3>{_e(title)}</h3>")
         sa, sb = cam["stats_a"], cam["stats_b"]
         rows = [["resolution (h, w)", str(sa["resolution_hw"]), str(sb["resolution_hw"]), None]]
-        for key, name, title in (("brightness", "brightness", "brightness (0-255)"),
+        # (row label: not ``title``, which names this camera's figure files below)
+        for key, name, label in (("brightness", "brightness", "brightness (0-255)"),
                                  ("sharpness_laplacian_var", "sharpness", "sharpness (Laplacian variance)"),
                                  ("saturation", "saturation", "saturation (0-255)")):
-            rows.append([title, sa[key].get("median"), sb[key].get("median"),
+            rows.append([label, sa[key].get("median"), sb[key].get("median"),
                          cam["distances"][name]["w1_norm"]])
         rows.append(["mean R, G, B", ", ".join(f"{v:.0f}" for v in sa["channel_mean"]),
                      ", ".join(f"{v:.0f}" for v in sb["channel_mean"]), None])

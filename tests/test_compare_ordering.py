@@ -24,7 +24,6 @@ What is asserted, and what deliberately is not:
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
