@@ -55,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--optimizer", choices=("lm", "adam"), default="lm",
                    help="lm: robust Levenberg-Marquardt (default, converges in ~20 renders); "
                         "adam: the paper's optimiser with a coarse-to-fine schedule (slower)")
+    p.add_argument("--beta", type=float, default=5.0,
+                   help="weight of the mask (silhouette) term against the depth term (paper: 5); lower it "
+                        "when masks are rougher than the depth")
     p.add_argument("--threads", type=int, default=2, help="CPU threads for ray casting and torch")
     p.add_argument("--debug", action="store_true", help="tracebacks and progress logging")
     return p
@@ -74,7 +77,7 @@ def run(args: argparse.Namespace) -> dict:
     session = parse_session_spec(config.extra.get("calibration_session"), file=paths.dataset_yaml)
     out = args.out or Path("outputs") / "calibration" / args.dataset.resolve().name / "calibration.yaml"
     out.parent.mkdir(parents=True, exist_ok=True)
-    report: dict = {"dataset": str(args.dataset), "optimizer": args.optimizer}
+    report: dict = {"dataset": str(args.dataset), "optimizer": args.optimizer, "beta": args.beta}
 
     # Stage 1: board + zero-pose jig (or a given starting calibration).
     if args.init is not None:
@@ -128,9 +131,10 @@ def run(args: argparse.Namespace) -> dict:
         # Automatic masks leave whole links unseen (the wrist behind the hands): hold what the data
         # cannot see near its start with a prior twice as wide as the expected initial error.
         prior = (0.04, np.radians(4.0), np.radians(4.0)) if auto else None
-        result = refine_lm(scene, initial, intr, LMOptions(n_threads=args.threads, prior_sigma=prior))
+        result = refine_lm(scene, initial, intr, LMOptions(n_threads=args.threads, prior_sigma=prior,
+                                                           beta=args.beta))
     else:
-        result = refine(scene, initial, intr, RefineOptions(n_threads=args.threads))
+        result = refine(scene, initial, intr, RefineOptions(n_threads=args.threads, beta=args.beta))
     refined = result.calibration
     timings["refine"] = time.perf_counter() - t2
     save_calibration(refined, out)

@@ -67,7 +67,10 @@ def c2st_figure(c2st: dict[str, dict[str, Any]], path: Path) -> Path:
     for i, name in enumerate(names):
         res = c2st[name]
         acc, (lo, hi) = res["accuracy"], res["ci95"]
-        color = "#2ca02c" if lo <= 0.5 <= hi else ("#d62728" if acc > 0.8 else "#ff9f1c")
+        if lo <= 0.5 <= hi:  # orange when only the interval's width keeps a high accuracy from a verdict
+            color = "#2ca02c" if acc < 0.65 else "#ff9f1c"
+        else:
+            color = "#d62728" if acc > 0.8 else "#ff9f1c"
         ax.barh(i, acc - 0.5, left=0.5, color=color, alpha=0.8, height=0.6)
         ax.errorbar(acc, i, xerr=[[max(acc - lo, 0.0)], [max(hi - acc, 0.0)]], color="k", capsize=4, lw=1)
         ax.text(1.01, i, f"{acc:.2f} [{lo:.2f}, {hi:.2f}]", va="center", fontsize=8)

@@ -142,12 +142,6 @@ def jsonable(obj: Any) -> Any:
     return json.loads(json.dumps(obj, default=_json_default))
 
 
-def robot_type(config: DatasetConfig) -> str:
-    """``rizon4`` for ``builtin:rizon4``, the file stem for a URDF path."""
-    spec = config.robot_urdf
-    return spec.split(":", 1)[1] if spec.startswith("builtin:") else Path(spec).stem
-
-
 def output_fps(config: DatasetConfig, stamps_ns: np.ndarray) -> int:
     """The dataset's (integer) rate: ``fps`` from dataset.yaml, else the colour stream's median rate."""
     if config.fps is not None:
@@ -265,7 +259,7 @@ class EpisodeSink:
                        for g in self.graphs if "ingest" in g.keys), default=0)
         self.writer = LeRobotWriter(self.root, repo_id=self.repo_id, fps=fps, arms=self.config.arm_names,
                                     height=hw[0], width=hw[1], max_episode_frames=longest,
-                                    encoder_threads=self.encoder_threads, robot_type=robot_type(self.config))
+                                    encoder_threads=self.encoder_threads, robot_type=self.config.robot_type)
 
     def abort(self) -> None:
         if self.writer is not None:

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from sample import sensors, timing
-from sample.generate import SampleGenerator, SampleSummary, _rng, object_poses, plan_files
+from sample.generate import ROBOT_URDF, SampleGenerator, SampleSummary, _rng, object_poses, plan_files
+from schemas.config import robot_type_of
 from stages.write import LeRobotWriter, WriteEpisode, airexo_metadata
 
 TELEOP_REPO_ID = "local/airexo2_sample_teleop"
@@ -38,7 +39,7 @@ def generate_teleop(out: Path, seed: int = 0, n_episodes: int = 3, short: bool =
     max_frames = max(int(slot.plan.duration_s * fps) + 1 for _, slot in slots)
     summary = SampleSummary(out_dir=out, recordings=[])
     with LeRobotWriter(out, repo_id=TELEOP_REPO_ID, fps=fps, arms=gen.arms, height=intr.height, width=intr.width,
-                       max_episode_frames=max_frames, robot_type="flexiv_rizon4_dual") as writer:
+                       max_episode_frames=max_frames, robot_type=robot_type_of(ROBOT_URDF)) as writer:
         for fp, slot in slots:
             t = slot.start_s + np.arange(int(slot.plan.duration_s * fps) + 1) / fps
             links, truth = gen.link_poses(fp, t)

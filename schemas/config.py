@@ -61,6 +61,16 @@ class DatasetConfig:
         """Arms in output order (left first)."""
         return [a for a in ARM_NAMES if a in self.arms]
 
+    @property
+    def robot_type(self) -> str:
+        """LeRobot's ``robot_type``: ``rizon4`` for ``builtin:rizon4``, else the URDF's file stem."""
+        return robot_type_of(self.robot_urdf)
+
+
+def robot_type_of(robot_urdf: str) -> str:
+    """``robot_type`` for a ``robot.urdf`` spec (shared by converted and teleop datasets so they compare)."""
+    return robot_urdf[len(BUILTIN_PREFIX):] if robot_urdf.startswith(BUILTIN_PREFIX) else Path(robot_urdf).stem
+
 
 def _resolve_urdf(value: Any, *, file: Path, key: str) -> str:
     if not isinstance(value, str) or not value:

@@ -47,7 +47,9 @@ def _lst(v: Any) -> str:
     return "[" + ",".join(str(x) for x in v) + "]"
 
 
-def rise2_cpu_args(workspace_min=SAMPLE_WORKSPACE_MIN, workspace_max=SAMPLE_WORKSPACE_MAX, warmup: int = 10) -> list[str]:
+def rise2_cpu_args(
+    workspace_min=SAMPLE_WORKSPACE_MIN, workspace_max=SAMPLE_WORKSPACE_MAX, warmup: int = 10
+) -> list[str]:
     """A reduced RISE-2 that trains at a few seconds per batch of 8 on one CPU thread.
 
     Same architecture as the paper (sparse encoder -> aligner -> readout transformer -> CNN DDIM head),
@@ -88,7 +90,10 @@ def diffusion_cpu_args(rgb_key: str, rgb_shape: list[int], state_dim: int, warmu
     20 inference steps (100 training steps), ResNet-18 from scratch (GroupNorm, as the original for
     non-pretrained backbones) at 160x96 with a 90 % random crop. Inputs: colour image + observation.state.
     """
-    feats = {rgb_key: {"type": "VISUAL", "shape": list(rgb_shape)}, "observation.state": {"type": "STATE", "shape": [state_dim]}}
+    feats = {
+        rgb_key: {"type": "VISUAL", "shape": list(rgb_shape)},
+        "observation.state": {"type": "STATE", "shape": [state_dim]},
+    }
     return [
         "--policy.input_features=" + json.dumps(feats),
         "--policy.n_obs_steps=1",
@@ -174,7 +179,11 @@ def bench_select_action(
 
     register_third_party_plugins()
     checkpoint = Path(checkpoint)
-    train_cfg = json.loads((checkpoint / "train_config.json").read_text()) if (checkpoint / "train_config.json").exists() else {}
+    train_cfg = (
+        json.loads((checkpoint / "train_config.json").read_text())
+        if (checkpoint / "train_config.json").exists()
+        else {}
+    )
     ds_cfg = train_cfg.get("dataset", {}) or {}
     cfg = PreTrainedConfig.from_pretrained(checkpoint)
     cfg.device = device
@@ -230,7 +239,9 @@ def bench_select_action(
 
 
 # ----------------------------------------------------------------------------------------------- references
-def reference_predictors(dataset_root: str | Path, train_episodes: list[int], eval_episodes: list[int], horizon: int = 20) -> dict[str, Any]:
+def reference_predictors(
+    dataset_root: str | Path, train_episodes: list[int], eval_episodes: list[int], horizon: int = 20
+) -> dict[str, Any]:
     """Per-horizon-step errors of two trivial predictors, over the same frames/steps that `evaluate` uses.
 
     hold_current_pose: every step of the chunk = observation.state at t (the TCP does not move);
@@ -242,7 +253,9 @@ def reference_predictors(dataset_root: str | Path, train_episodes: list[int], ev
     from .evaluate import action_errors
 
     files = sorted((Path(dataset_root) / "data").rglob("*.parquet"))
-    df = pd.concat([pd.read_parquet(f, columns=["episode_index", "frame_index", "action", "observation.state"]) for f in files])
+    df = pd.concat(
+        [pd.read_parquet(f, columns=["episode_index", "frame_index", "action", "observation.state"]) for f in files]
+    )
     df = df.sort_values(["episode_index", "frame_index"])
     act = {e: np.stack(g["action"].to_numpy()).astype(np.float64) for e, g in df.groupby("episode_index")}
     state = {e: np.stack(g["observation.state"].to_numpy()).astype(np.float64) for e, g in df.groupby("episode_index")}
@@ -283,7 +296,11 @@ def format_report(results: dict[str, Any]) -> str:
         return f"{label:<28}" + "".join(f"{v:>{w}}" for v in vals)
 
     lines.append(row("", cols))
-    for k, label in (("translation_err_mm", "mean translation [mm]"), ("rotation_err_deg", "mean rotation [deg]"), ("gripper_err_mm", "mean gripper [mm]")):
+    for k, label in (
+        ("translation_err_mm", "mean translation [mm]"),
+        ("rotation_err_deg", "mean rotation [deg]"),
+        ("gripper_err_mm", "mean gripper [mm]"),
+    ):
         vals = [f"{results['policies'][p]['eval'][f'mean_{k}']:.1f}" for p in pols]
         vals += [f"{refs[r][f'mean_{k}']:.1f}" for r in refs]
         lines.append(row(label, vals))
@@ -295,7 +312,9 @@ def format_report(results: dict[str, Any]) -> str:
         for c in cols:
             ev = results["policies"][c]["eval"] if c in pols else refs[c]
             if h < len(ev["translation_err_mm"]):
-                vals.append(f"{ev['translation_err_mm'][h]:.0f}/{ev['rotation_err_deg'][h]:.1f}/{ev['gripper_err_mm'][h]:.1f}")
+                vals.append(
+                    f"{ev['translation_err_mm'][h]:.0f}/{ev['rotation_err_deg'][h]:.1f}/{ev['gripper_err_mm'][h]:.1f}"
+                )
             else:
                 vals.append("-")
         lines.append(row(f"  step {h:2d}", vals))
@@ -343,7 +362,9 @@ def _check_workspace(root: Path, lo: tuple, hi: tuple) -> list[str]:
         for ax in range(3):
             a, b = amin[arm * 10 + ax], amax[arm * 10 + ax]
             if a < lo[ax] or b > hi[ax]:
-                warnings.append(f"arm {arm} axis {'xyz'[ax]}: actions {a:.2f}..{b:.2f} m outside the box {lo[ax]}..{hi[ax]}")
+                warnings.append(
+                    f"arm {arm} axis {'xyz'[ax]}: actions {a:.2f}..{b:.2f} m outside the box {lo[ax]}..{hi[ax]}"
+                )
     return warnings
 
 
@@ -400,19 +421,49 @@ def cmd_run(a: argparse.Namespace) -> dict[str, Any]:
         },
         "policies": {k: v for k, v in prev.get("policies", {}).items() if k in POLICIES},
     }
-    commands = ["#!/usr/bin/env bash", "# generated by lerobot_policy_rise2.compare_baselines", "set -euo pipefail", "export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1"]
+    commands = [
+        "#!/usr/bin/env bash",
+        "# generated by lerobot_policy_rise2.compare_baselines",
+        "set -euo pipefail",
+        "export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1",
+    ]
     for pol in a.policies:
         run_dir = out / pol
         ckpt = run_dir / "train" / "checkpoints" / "last" / "pretrained_model"
         train_cmd = [train_bin, f"--policy.type={pol}", *common, f"--output_dir={run_dir / 'train'}", *per_policy[pol]]
-        eval_cmd = [py, "-m", "lerobot_policy_rise2.evaluate", "--checkpoint", str(ckpt), "--dataset-root", str(root),
-                    "--episodes", *map(str, a.eval_episodes), "--out", str(run_dir / "eval"),
-                    "--frame-stride", str(a.eval_frame_stride)]
+        eval_cmd = [
+            py,
+            "-m",
+            "lerobot_policy_rise2.evaluate",
+            "--checkpoint",
+            str(ckpt),
+            "--dataset-root",
+            str(root),
+            "--episodes",
+            *map(str, a.eval_episodes),
+            "--out",
+            str(run_dir / "eval"),
+            "--frame-stride",
+            str(a.eval_frame_stride),
+        ]
         if a.eval_max_frames:
             eval_cmd += ["--max-frames", str(a.eval_max_frames)]
-        bench_cmd = [py, "-m", "lerobot_policy_rise2.compare_baselines", "bench", "--checkpoint", str(ckpt),
-                     "--dataset-root", str(root), "--episodes", *map(str, a.eval_episodes), "--n", str(a.bench_frames),
-                     "--json-out", str(run_dir / "bench.json")]
+        bench_cmd = [
+            py,
+            "-m",
+            "lerobot_policy_rise2.compare_baselines",
+            "bench",
+            "--checkpoint",
+            str(ckpt),
+            "--dataset-root",
+            str(root),
+            "--episodes",
+            *map(str, a.eval_episodes),
+            "--n",
+            str(a.bench_frames),
+            "--json-out",
+            str(run_dir / "bench.json"),
+        ]
         commands += [f"# {pol}", shlex.join(train_cmd), shlex.join(eval_cmd), shlex.join(bench_cmd)]
         entry: dict[str, Any] = dict(results["policies"].get(pol, {}))
         if not a.skip_train:
@@ -425,7 +476,9 @@ def cmd_run(a: argparse.Namespace) -> dict[str, Any]:
                 **meas,
                 **{k: v for k, v in parsed.items() if k != "losses"},
                 "learnable_params_m": parsed.get("learnable_params", 0) / 1e6,
-                "loss_first_last": f"{parsed.get('first_loss', float('nan')):.3f} -> {parsed.get('final_loss', float('nan')):.3f}",
+                "loss_first_last": "{:.3f} -> {:.3f}".format(
+                    parsed.get("first_loss", float("nan")), parsed.get("final_loss", float("nan"))
+                ),
             }
             (run_dir / "losses.json").write_text(json.dumps(parsed.get("losses", [])))
             print(f"[{pol}] trained in {meas['wall_s']:.0f} s, peak RSS {meas['peak_rss_gib']:.2f} GiB", flush=True)
@@ -469,7 +522,9 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--bench-frames", type=int, default=10, help="select_action timing frames (0: skip)")
     r.add_argument("--skip-train", action="store_true", help="reuse OUT/<policy>/train checkpoints")
     r.add_argument("--no-snapshot", dest="snapshot", action="store_false", help="train on the source folder itself")
-    r.add_argument("--rise2-arg", action="append", default=[], help="extra lerobot-train argument for RISE-2 (repeatable)")
+    r.add_argument(
+        "--rise2-arg", action="append", default=[], help="extra lerobot-train argument for RISE-2 (repeatable)"
+    )
     r.add_argument("--diffusion-arg", action="append", default=[], help="extra lerobot-train argument for diffusion")
     s = sub.add_parser("show", help="re-print OUT/results.json")
     s.add_argument("--out", default="outputs/compare_diffusion")
