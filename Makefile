@@ -33,8 +33,9 @@ push:  ## upload a converted dataset: make push DATASET_DIR=outputs/sample REPO=
 fidelity: $(SAMPLE_DIR)/dataset.yaml  ## adapted frames vs ground_truth/ -> outputs/fidelity.json
 	$(PY) -m fidelity $(DATASET) $(OUT) $(ARGS)
 
-calibrate: $(SAMPLE_DIR)/dataset.yaml  ## ArUco + differentiable-rendering calibration of DATASET
+calibrate: $(if $(filter $(SAMPLE_DIR),$(DATASET)),$(SAMPLE_DIR)/dataset.yaml)  ## ArUco + differentiable-rendering calibration -> outputs/calibration/<name>/
 	$(PY) -m calibrate $(DATASET) $(ARGS)
+	@echo "use it: make adapt DATASET=$(DATASET) CALIBRATION=outputs/calibration/$(DATASET_NAME)/calibration.yaml"
 
 compare:  ## make compare A=<dataset> B=<dataset> OUT=<folder>
 	$(PY) -m compare $(A) $(B) --out $(OUT) $(ARGS)

@@ -62,6 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="visual stage: adapt (default; stages.visual: human and exoskeleton removed, robot "
                         "rendered in with a z-test, depth adapted) or passthrough (recorded frames, for ablations)")
     a.add_argument("--quiet", action="store_true", help="no progress lines, no summary")
+    a.add_argument("--calibration", type=Path, metavar="FILE",
+                   help="calibration.yaml to use instead of DATASET/calibration.yaml (e.g. from `make calibrate`)")
     a.add_argument("--visual-set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a visual-adaptor option (dataset.yaml `visual:` section), e.g. refine=mask-only, "
                         "masks.segmenter=mediapipe, depth.denoise=true; repeatable")
@@ -95,7 +97,7 @@ def _adapt(args: argparse.Namespace) -> int:
         workers=args.workers, scheduler=args.scheduler, overwrite=args.overwrite, salvage=args.salvage,
         repo_id=args.repo_id, stages=_stage_list(args.stages), from_stage=args.from_stage,
         cache_dir=args.cache_dir, use_cache=not args.no_cache, visual=args.visual, quiet=args.quiet,
-        qa=not args.no_qa, visual_options=tuple(args.visual_set),
+        qa=not args.no_qa, visual_options=tuple(args.visual_set), calibration=args.calibration,
     )
     if args.workers is not None and args.workers < 0:
         raise InputError(f"expected 0 or more, got {args.workers}", key="--workers")

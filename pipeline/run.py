@@ -67,6 +67,7 @@ class AdaptOptions:
     visual: str = "passthrough"
     encoder_threads: int | None = None
     quiet: bool = False
+    calibration: Path | None = None  # e.g. `make calibrate`'s result; default DATASET/calibration.yaml
     visual_options: tuple[str, ...] = ()  # KEY=VALUE overrides of the dataset.yaml `visual:` section
     qa: bool = True  # per kept episode: qa/episode_<k>.mp4 (input | masks | adapted) and a contact sheet
 
@@ -87,9 +88,9 @@ def check_output(out: Path, dataset: Path, overwrite: bool) -> None:
         raise InputError("output exists and is not a LeRobot dataset; refusing to replace it", file=out)
 
 
-def input_files(paths: DatasetPaths) -> list[Path]:
+def input_files(paths: DatasetPaths, calibration_yaml: Path) -> list[Path]:
     """Every file the conversion reads: the two YAMLs, the recordings, the reference if any."""
-    files = [paths.dataset_yaml, paths.calibration_yaml, *paths.recordings()]
+    files = [paths.dataset_yaml, calibration_yaml, *paths.recordings()]
     if paths.reference_mcap is not None:
         files.append(paths.reference_mcap)
     return files
@@ -297,8 +298,9 @@ def adapt(dataset: str | Path, out: str | Path, options: AdaptOptions | None = N
     check_output(out, dataset, opts.overwrite)
     paths = DatasetPaths(dataset)
     config = load_dataset_config(paths.dataset_yaml)
-    calibration = load_calibration(paths.calibration_yaml)
-    files = input_files(paths)
+    calibration_yaml = Path(opts.calibration).absolute() if opts.calibration else paths.calibration_yaml
+    calibration = load_calibration(calibration_yaml)
+    files = input_files(paths, calibration_yaml)
     recordings = paths.recordings()
     spec = spec or default_pipeline(opts.visual)
     forced = resolve_forced(spec, opts.stages, opts.from_stage)
@@ -352,7 +354,8 @@ def adapt(dataset: str | Path, out: str | Path, options: AdaptOptions | None = N
             reasons = "; ".join(f"{e.label}: {', '.join(e.reasons)}" for e in report.rejected)
             raise InputError(f"no episode was kept ({reasons})")
         provenance = {
-            "inputs": {str(f.relative_to(dataset)): hashes[f] for f in files},
+            "inputs": {(str(f.relative_to(dataset)) if f.is_relative_to(dataset) else str(f)): hashes[f]
+                       for f in files},
             "config": {"dataset": jsonable(config), "calibration": calibration.to_dict(),
                        "options": {"salvage": opts.salvage, "visual": opts.visual},
                        "stages": {s.name: code_digest(s.code_modules) for s in spec.stages}},
