@@ -87,6 +87,11 @@ class DistributedExecutor:
             self.description = f"dask scheduler at {address}"
         else:
             n = workers or available_cores()
+            # distributed configures its loggers at INFO on import; the cluster's start-up chatter
+            # (scheduler address, nannies, workers registering) is not for the user's terminal.
+            for name in ("distributed", "distributed.scheduler", "distributed.nanny", "distributed.core",
+                         "distributed.http.proxy"):
+                logging.getLogger(name).setLevel(logging.WARNING)
             # One thread per process: stages are numpy/torch/Open3D heavy and hold the GIL in parts;
             # processes give real parallelism, and nannies pin BLAS/OpenMP to one thread each.
             self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
