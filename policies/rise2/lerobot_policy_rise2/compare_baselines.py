@@ -8,7 +8,8 @@ side by side. Results go to `OUT/results.json` (plus every run's log, checkpoint
 the exact commands in `OUT/commands.sh`).
 
     python -m lerobot_policy_rise2.compare_baselines run --dataset-root outputs/sample \
-        --out outputs/compare_diffusion [--steps 100] [--batch-size 8] [--train-episodes 0 1] [--eval-episodes 2]
+        --out outputs/compare_diffusion [--steps 300] [--preset light] [--batch-size 8] \
+        [--train-episodes 0 1] [--eval-episodes 2]
     python -m lerobot_policy_rise2.compare_baselines show --out outputs/compare_diffusion   # re-print
     python -m lerobot_policy_rise2.compare_baselines bench --checkpoint CKPT --dataset-root DS --episodes 2
 
@@ -47,35 +48,65 @@ def _lst(v: Any) -> str:
     return "[" + ",".join(str(x) for x in v) + "]"
 
 
+#: Size presets shared by both policies. "light" (default): 300 steps x batch 8 fit in ~8-9 min for RISE-2 on
+#: one busy CPU thread; "reduced": twice the widths (about 3x slower per step).
+PRESETS: dict[str, dict[str, Any]] = {
+    "light": {
+        "rise2": {
+            "depth_resize_wh": (96, 54),
+            "sparse_planes": (16, 32, 32, 32),
+            "sparse_out_dim": 32,
+            "dense_out_dim": 32,
+            "aligner_mlp": (64, 64, 64),
+            "aligner_planes": (64, 64, 128, 128),
+            "d_model": 128,
+            "dim_feedforward": 512,
+        },
+        "unet_down_dims": (128, 256),
+    },
+    "reduced": {
+        "rise2": {
+            "depth_resize_wh": (128, 72),
+            "sparse_planes": (16, 32, 64, 64),
+            "sparse_out_dim": 64,
+            "dense_out_dim": 64,
+            "aligner_mlp": (128, 128, 128),
+            "aligner_planes": (128, 128, 256, 256),
+            "d_model": 256,
+            "dim_feedforward": 1024,
+        },
+        "unet_down_dims": (256, 512),
+    },
+}
+
+
+def _val(v: Any) -> str:
+    return _lst(v) if isinstance(v, (tuple, list)) else str(v)
+
+
 def rise2_cpu_args(
-    workspace_min=SAMPLE_WORKSPACE_MIN, workspace_max=SAMPLE_WORKSPACE_MAX, warmup: int = 10
+    workspace_min=SAMPLE_WORKSPACE_MIN, workspace_max=SAMPLE_WORKSPACE_MAX, warmup: int = 10, preset: str = "light"
 ) -> list[str]:
-    """A reduced RISE-2 that trains at a few seconds per batch of 8 on one CPU thread.
+    """A reduced RISE-2 for one CPU thread (`PRESETS[preset]`).
 
     Same architecture as the paper (sparse encoder -> aligner -> readout transformer -> CNN DDIM head),
-    halved widths, ResNet-18 (random init) at 160x96, depth at 128x72, 1 cm voxels; the aligner's last
-    stride is 1 so tokens keep the paper's 16 cm cells (16 voxels of 1 cm instead of 32 of 5 mm).
+    narrower, ResNet-18 (random init) at 160x96, depth resized to 96x54 / 128x72, 1 cm voxels; the aligner's
+    last stride is 1 so tokens keep the paper's 16 cm cells (16 voxels of 1 cm instead of 32 of 5 mm).
     """
+    p = PRESETS[preset]
+    sized = {**p["rise2"], "unet_down_dims": p["unet_down_dims"]}
     return [
         "--policy.dense_backbone=resnet18",
         "--policy.dense_weights=null",
         "--policy.image_resize_wh=[160,96]",
-        "--policy.depth_resize_wh=[128,72]",
         "--policy.voxel_size_m=0.01",
         "--policy.workspace=custom",
         f"--policy.workspace_min={_lst(workspace_min)}",
         f"--policy.workspace_max={_lst(workspace_max)}",
         "--policy.sparse_init_dim=16",
-        "--policy.sparse_planes=[16,32,64,64]",
-        "--policy.sparse_out_dim=64",
-        "--policy.dense_out_dim=64",
-        "--policy.aligner_mlp=[128,128,128]",
-        "--policy.aligner_planes=[128,128,256,256]",
         "--policy.aligner_strides=[4,2,2,1]",
-        "--policy.d_model=256",
         "--policy.n_heads=4",
-        "--policy.dim_feedforward=1024",
-        "--policy.unet_down_dims=[256,512]",
+        *[f"--policy.{k}={_val(v)}" for k, v in sized.items()],
         "--policy.horizon=20",
         "--policy.n_action_steps=20",
         "--policy.num_inference_steps=20",
@@ -83,11 +114,13 @@ def rise2_cpu_args(
     ]
 
 
-def diffusion_cpu_args(rgb_key: str, rgb_shape: list[int], state_dim: int, warmup: int = 10) -> list[str]:
+def diffusion_cpu_args(
+    rgb_key: str, rgb_shape: list[int], state_dim: int, warmup: int = 10, preset: str = "light"
+) -> list[str]:
     """LeRobot's Diffusion Policy matched to the RISE-2 run where the designs allow it.
 
-    One observation frame, horizon 20 (all 20 steps returned), the same U-Net widths (256, 512), DDIM with
-    20 inference steps (100 training steps), ResNet-18 from scratch (GroupNorm, as the original for
+    One observation frame, horizon 20 (all 20 steps returned), the same U-Net widths as RISE-2's head, DDIM
+    with 20 inference steps (100 training steps), ResNet-18 from scratch (GroupNorm, as the original for
     non-pretrained backbones) at 160x96 with a 90 % random crop. Inputs: colour image + observation.state.
     """
     feats = {
@@ -104,7 +137,7 @@ def diffusion_cpu_args(rgb_key: str, rgb_shape: list[int], state_dim: int, warmu
         "--policy.crop_ratio=0.9",
         "--policy.pretrained_backbone_weights=null",
         "--policy.use_group_norm=true",
-        "--policy.down_dims=[256,512]",
+        f"--policy.down_dims={_lst(PRESETS[preset]['unet_down_dims'])}",
         "--policy.noise_scheduler_type=DDIM",
         "--policy.num_inference_steps=20",
         f"--policy.scheduler_warmup_steps={warmup}",
@@ -288,7 +321,8 @@ def format_report(results: dict[str, Any]) -> str:
     s = results.get("setup", {})
     lines.append(
         f"held-out episodes {s.get('eval_episodes')} | trained on {s.get('train_episodes')} | "
-        f"{s.get('steps')} steps x batch {s.get('batch_size')} | CPU, {s.get('threads')} thread(s)"
+        f"{s.get('steps')} steps x batch {s.get('batch_size')} | preset {s.get('preset', 'reduced')} | "
+        f"CPU, {s.get('threads')} thread(s)"
     )
     lines.append("")
 
@@ -403,8 +437,8 @@ def cmd_run(a: argparse.Namespace) -> dict[str, Any]:
         f"--save_freq={a.steps}",
     ]
     per_policy = {
-        "rise2": rise2_cpu_args(tuple(a.workspace_min), tuple(a.workspace_max), warmup) + list(a.rise2_arg),
-        "diffusion": diffusion_cpu_args(rgb_key, rgb_shape, state_dim, warmup) + list(a.diffusion_arg),
+        "rise2": rise2_cpu_args(tuple(a.workspace_min), tuple(a.workspace_max), warmup, a.preset) + list(a.rise2_arg),
+        "diffusion": diffusion_cpu_args(rgb_key, rgb_shape, state_dim, warmup, a.preset) + list(a.diffusion_arg),
     }
     prev = json.loads((out / "results.json").read_text()) if (out / "results.json").exists() else {}
     results: dict[str, Any] = {
@@ -415,6 +449,7 @@ def cmd_run(a: argparse.Namespace) -> dict[str, Any]:
             "eval_episodes": a.eval_episodes,
             "steps": a.steps,
             "batch_size": a.batch_size,
+            "preset": a.preset,
             "seed": a.seed,
             "threads": _env()["OMP_NUM_THREADS"],
             "args": per_policy,
@@ -508,7 +543,8 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--repo-id", default="local/sample")
     r.add_argument("--out", default="outputs/compare_diffusion")
     r.add_argument("--policies", nargs="+", default=list(POLICIES), choices=POLICIES)
-    r.add_argument("--steps", type=int, default=100)
+    r.add_argument("--steps", type=int, default=300)
+    r.add_argument("--preset", default="light", choices=list(PRESETS), help="model sizes (both policies)")
     r.add_argument("--batch-size", type=int, default=8)
     r.add_argument("--seed", type=int, default=1000)
     r.add_argument("--num-workers", type=int, default=0, help="data-loader workers (0: load in the training process)")

@@ -6,7 +6,7 @@
 # outputs/compare_diffusion): results.json, report.txt, commands.sh (the exact commands), per-policy logs,
 # checkpoints and eval.png.
 #
-#   policies/rise2/scripts/compare_with_diffusion.sh                      # defaults: 100 steps x batch 8
+#   policies/rise2/scripts/compare_with_diffusion.sh                      # defaults: 300 steps x batch 8, preset light
 #   policies/rise2/scripts/compare_with_diffusion.sh --steps 300          # any `run` option passes through
 #   policies/rise2/scripts/compare_with_diffusion.sh --skip-train         # re-evaluate existing checkpoints
 #   .venv/bin/python -m lerobot_policy_rise2.compare_baselines show       # re-print the last results
