@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kinematics.urdf import rpy_to_matrix
 from schemas.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -69,14 +70,6 @@ def default_cache_dir() -> Path:
 # Small geometry helpers
 
 
-def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
-    """URDF roll-pitch-yaw (fixed axes X, then Y, then Z) to a rotation matrix ``Rz @ Ry @ Rx``."""
-    r, p, y = (float(a) for a in rpy)
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return Rz @ Ry @ Rx
 
 
 def origin_to_matrix(xyz: np.ndarray, rpy: np.ndarray) -> np.ndarray:
