@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from kinematics.mapping import encoders_to_joints
+from kinematics.mapping import encoders_to_joints, wrap_to_range
 from schemas.calibration import Calibration, CameraIntrinsics
 from schemas.config import DatasetConfig
 from schemas.episode import IngestedEpisode
@@ -548,7 +548,10 @@ class _EpisodeIngest:
                                    self.lower[arm])
             width = arm_cal.gripper.width_m(enc[:, N_ARM_JOINTS])
             if n_read and keep.size:
-                joints_rad[arm] = q[a] + w * (q[b] - q[a])
+                # Interpolate along the shorter way round: two readings either side of the 2 pi seam
+                # of a joint's range must not sweep through the whole circle between them.
+                step = wrap_to_range(q[b] - q[a], np.full(N_ARM_JOINTS, -np.pi))
+                joints_rad[arm] = wrap_to_range(q[a] + w * step, self.lower[arm])
                 gripper_width_m[arm] = width[a] + w[:, 0] * (width[b] - width[a])
             else:
                 joints_rad[arm] = np.zeros((keep.size, N_ARM_JOINTS))

@@ -293,3 +293,14 @@ def test_raw_colour_wins_when_both_topics_are_present(tmp_path: Path) -> None:
     ep = ingest(p)
     assert ep.n_frames == 2 and ep.encoder_stats["colour_topic"] == TOPIC_COLOR
     np.testing.assert_array_equal(ep.rgb, np.stack([rgb_pattern(0), rgb_pattern(1)]))
+
+
+def test_interpolation_takes_the_short_way_across_the_wrap_seam() -> None:
+    """Two readings either side of a joint's 2 pi seam: the frame between them lies near the seam."""
+    from kinematics.mapping import wrap_to_range
+
+    lower = np.full(7, -np.pi)  # a joint without limits wraps at +-pi
+    q_a, q_b = np.full(7, np.pi - 0.02), np.full(7, -np.pi + 0.02)  # 0.04 rad apart across the seam
+    step = wrap_to_range(q_b - q_a, lower)
+    mid = wrap_to_range(q_a + 0.5 * step, lower)
+    np.testing.assert_allclose(np.abs(mid), np.pi, atol=1e-12)  # not 0, where a naive blend would land
