@@ -375,7 +375,8 @@ class Renderer:
             depth[idx] = t_hit[closer]
             pid[idx] = k + self.first_part_id
             if shade:
-                written.append((k, R, idx, hit["primitive_ids"].numpy()[closer], hit["primitive_uvs"].numpy()[closer]))
+                written.append((k, R, idx, hit["primitive_ids"].numpy()[closer], hit["primitive_uvs"].numpy()[closer],
+                                rays[closer, 3:]))
         normal = np.zeros((n_pix, 3), np.float32)
         rgb = np.zeros((n_pix, 3), np.uint8)
         if written:
@@ -385,37 +386,43 @@ class Renderer:
                             normal_camera=normal.reshape(H, W, 3), rgb=rgb.reshape(H, W, 3))
 
     def _shade(self, written: list, depth: np.ndarray, pid: np.ndarray, normal: np.ndarray, rgb: np.ndarray) -> None:
-        """Normals (camera frame, facing the camera) and Blinn-Phong colour for the visible pixels."""
-        all_idx, all_n, all_c, all_d = [], [], [], []
-        for k, R, idx, prim, uv in written:
+        """Normals (camera frame, facing the camera) and Blinn-Phong colour for the visible pixels.
+
+        Normals are interpolated and back-face flipped in each part's own frame (the ray directions
+        are already there) and rotated to the camera once; the lighting runs once over all pixels.
+        """
+        all_idx, all_n, all_c = [], [], []
+        for k, R, idx, prim, uv, d_part in written:
             own = pid[idx] == k + self.first_part_id  # not overwritten later by a nearer part
-            if not own.any():
-                continue
+            if not own.all():
+                if not own.any():
+                    continue
+                idx, prim, uv, d_part = idx[own], prim[own], uv[own], d_part[own]
             part = self._parts[k]
-            idx, tri, uv = idx[own], prim[own], uv[own]
-            Rt = R.T.astype(np.float32)
-            d = self._dirs[idx]
-            n_geo = np.take(part.face_normals, tri, axis=0) @ Rt
+            fn = np.take(part.face_normals, prim, axis=0)
             if part.corner_normals is not None:
-                w = np.empty((idx.size, 3), np.float32)  # Embree barycentrics: p = (1-u-v) v0 + u v1 + v v2
-                w[:, 1:] = uv
-                w[:, 0] = 1.0 - uv[:, 0] - uv[:, 1]
-                n = np.einsum("nkj,nk->nj", np.take(part.corner_normals, tri, axis=0), w) @ Rt
+                c = np.take(part.corner_normals, prim, axis=0)  # (n, 3 corners, 3)
+                u, v = uv[:, 0:1], uv[:, 1:2]  # Embree barycentrics: p = (1-u-v) v0 + u v1 + v v2
+                n = c[:, 0] * (1.0 - u - v)
+                n += c[:, 1] * u
+                n += c[:, 2] * v
             else:
-                n = n_geo
+                n = fn
             # Open meshes and inward-wound files show back faces: flip those to face the camera.
-            n[np.einsum("ij,ij->i", n_geo, d) > 0] *= -1.0
+            flip = np.einsum("ij,ij->i", fn, d_part) > 0
+            n = n @ R.T.astype(np.float32)
+            if flip.any():
+                n[flip] *= -1.0
             all_idx.append(idx)
             all_n.append(n)
-            all_d.append(d)
-            all_c.append(np.take(part.color, tri, axis=0) if part.color.ndim == 2
+            all_c.append(np.take(part.color, prim, axis=0) if part.color.ndim == 2
                          else np.broadcast_to(part.color, (idx.size, 3)))
         if not all_idx:
             return
         idx = np.concatenate(all_idx)
         n = _normalized(np.concatenate(all_n))
         albedo = np.concatenate(all_c)
-        d = np.concatenate(all_d)
+        d = self._dirs[idx]
         p = d * depth[idx, None]  # camera-frame hit points (dirs have z = 1)
         to_light = _normalized(self.light_position_camera - p)
         half = _normalized(to_light - d * self._inv_dir_len[idx, None])  # light + eye directions

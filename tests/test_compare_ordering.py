@@ -24,35 +24,25 @@ What is asserted, and what deliberately is not:
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
 from compare import compare_datasets
-from pipeline.cli import main as pipeline_main
-from sample.generate import generate_sample
 
 pytestmark = pytest.mark.slow  # ~1.5-2.5 min on a loaded 2-core machine: two samples, two conversions
 
-SEED = 0
-VISUALS = {"raw": "passthrough", "adapted": "adapt"}
+SEED = 0  # the seed of the conftest's short_sample
 
 
 @pytest.fixture(scope="module")
-def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, Any]]:
+def results(short_sample: dict[str, Path]) -> dict[str, dict[str, Any]]:
     """``compare_datasets(<conversion>, teleop)`` for the raw and the adapted conversion of one short sample."""
-    root = tmp_path_factory.mktemp("ordering")
-    recorded, teleop = root / "recorded", root / "teleop"
-    generate_sample(recorded, seed=SEED, short=True)
-    generate_sample(teleop, seed=SEED, short=True, mode="teleop")
-    out = {}
-    for name, visual in VISUALS.items():
-        rc = pipeline_main(["adapt", str(recorded), str(root / name), "--visual", visual, "--workers", "0",
-                            "--no-qa", "--quiet"])
-        assert rc == 0, f"pipeline adapt --visual {visual} failed"
-        out[name] = compare_datasets(root / name, teleop, root / f"compare_{name}", report=False, seed=SEED)
-    return out
+    return {name: compare_datasets(short_sample[name], short_sample["teleop"],
+                                   short_sample["root"] / f"compare_{name}", report=False, seed=SEED)
+            for name in ("raw", "adapted")}
 
 
 def _hist_l1(stats_a: dict[str, Any], stats_b: dict[str, Any], key: str) -> float:
