@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-SHARED_ROBOTS = REPO_ROOT.parent / "shared" / "robots"
+# The team's shared robot models sit beside the checkout; AIREXO_SHARED_ROBOTS points elsewhere.
+SHARED_ROBOTS = Path(os.environ.get("AIREXO_SHARED_ROBOTS", REPO_ROOT.parent / "shared" / "robots"))
 
 
 @pytest.fixture(scope="session")
