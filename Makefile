@@ -7,7 +7,7 @@ OUT ?= outputs/$(DATASET_NAME)
 WORKERS ?=
 ARGS ?=
 
-.PHONY: setup adapt sample test bench push fidelity calibrate compare eval-policy lint clean
+.PHONY: setup adapt sample test bench push fidelity calibrate compare eval-policy compare-policies lint clean
 
 setup:  ## system packages (as root, when missing), .venv/, project + RISE-2 plugin editable
 	@bash scripts/setup.sh
@@ -40,8 +40,11 @@ calibrate: $(if $(filter $(SAMPLE_DIR),$(DATASET)),$(SAMPLE_DIR)/dataset.yaml)  
 compare:  ## make compare A=<dataset> B=<dataset> OUT=<folder>
 	$(PY) -m compare $(A) $(B) --out $(OUT) $(ARGS)
 
-eval-policy:  ## make eval-policy CKPT=<checkpoint dir> DATASET=<converted dataset>
-	$(PY) -m lerobot_policy_rise2.evaluate --checkpoint $(CKPT) --dataset $(DATASET) $(ARGS)
+eval-policy:  ## make eval-policy CKPT=<.../pretrained_model> DATASET=<converted dataset> -> eval.json next to CKPT
+	$(PY) -m lerobot_policy_rise2.evaluate --checkpoint $(CKPT) --dataset-root $(DATASET) $(ARGS)
+
+compare-policies:  ## RISE-2 vs LeRobot's diffusion on the converted sample, same step budget (CPU, ~15 min)
+	DATASET=$(if $(filter $(SAMPLE_DIR),$(DATASET)),outputs/sample,$(DATASET)) bash policies/rise2/scripts/compare_with_diffusion.sh $(ARGS)
 
 lint:
 	.venv/bin/ruff check .
