@@ -15,6 +15,7 @@ Design (why it is fast enough for two model renders per frame at 640x360 on 2 co
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -199,6 +200,8 @@ class Renderer:
         self._distorted = bool(np.any(self._D != 0))
         self._dirs = self._ray_directions()  # (H*W, 3) float32, z = 1
         self._inv_dir_len = (1.0 / np.linalg.norm(self._dirs, axis=1)).astype(np.float32)
+        self._dirs_x = np.ascontiguousarray(self._dirs[:, 0])  # per-component copies for the shading
+        self._dirs_y = np.ascontiguousarray(self._dirs[:, 1])
         # Normalised-plane box covering the image (plus a margin): hull polygons are clipped to it so
         # that points near the camera plane (huge x/z) never reach the integer polygon filler.
         nx, ny = self._dirs[:, 0], self._dirs[:, 1]
@@ -321,10 +324,11 @@ class Renderer:
             uv = uv.reshape(-1, 2)
         else:
             uv = poly * np.array([self._K[0, 0], self._K[1, 1]]) + np.array([self._K[0, 2], self._K[1, 2]])
-        u0 = max(int(np.floor(uv[:, 0].min())) - 1, 0)
-        v0 = max(int(np.floor(uv[:, 1].min())) - 1, 0)
-        u1 = min(int(np.ceil(uv[:, 0].max())) + 2, self.width)
-        v1 = min(int(np.ceil(uv[:, 1].max())) + 2, self.height)
+        (umin, vmin), (umax, vmax) = uv.min(axis=0).tolist(), uv.max(axis=0).tolist()
+        u0 = max(math.floor(umin) - 1, 0)
+        v0 = max(math.floor(vmin) - 1, 0)
+        u1 = min(math.ceil(umax) + 2, self.width)
+        v1 = min(math.ceil(vmax) + 2, self.height)
         if u0 >= u1 or v0 >= v1:
             return None
         # Full-width rows so that the mask's flat indices are image indices up to a row offset.
@@ -401,11 +405,10 @@ class Renderer:
             part = self._parts[k]
             fn = np.take(part.face_normals, prim, axis=0)
             if part.corner_normals is not None:
-                c = np.take(part.corner_normals, prim, axis=0)  # (n, 3 corners, 3)
-                u, v = uv[:, 0:1], uv[:, 1:2]  # Embree barycentrics: p = (1-u-v) v0 + u v1 + v v2
-                n = c[:, 0] * (1.0 - u - v)
-                n += c[:, 1] * u
-                n += c[:, 2] * v
+                w = np.empty((idx.size, 3), np.float32)  # Embree barycentrics: p = (1-u-v) v0 + u v1 + v v2
+                w[:, 1:] = uv
+                w[:, 0] = 1.0 - uv[:, 0] - uv[:, 1]
+                n = np.einsum("nkj,nk->nj", np.take(part.corner_normals, prim, axis=0), w)
             else:
                 n = fn
             # Open meshes and inward-wound files show back faces: flip those to face the camera.
@@ -419,26 +422,49 @@ class Renderer:
                          else np.broadcast_to(part.color, (idx.size, 3)))
         if not all_idx:
             return
+        # Lighting on per-component 1-D arrays (several times faster than (N, 3) rows with broadcasts).
         idx = np.concatenate(all_idx)
-        n = _normalized(np.concatenate(all_n))
+        n = np.concatenate(all_n)
         albedo = np.concatenate(all_c)
-        d = self._dirs[idx]
-        p = d * depth[idx, None]  # camera-frame hit points (dirs have z = 1)
-        to_light = _normalized(self.light_position_camera - p)
-        half = _normalized(to_light - d * self._inv_dir_len[idx, None])  # light + eye directions
-        lambert = np.clip(np.einsum("ij,ij->i", n, to_light), 0.0, 1.0)
-        spec = _power(np.clip(np.einsum("ij,ij->i", n, half), 0.0, 1.0), self.shininess)
+        nx, ny, nz = _unit(n[:, 0], n[:, 1], n[:, 2])
+        dx, dy = self._dirs_x[idx], self._dirs_y[idx]  # dirs have z = 1
+        z = depth[idx]
+        lp = self.light_position_camera
+        lx, ly, lz = _unit(lp[0] - dx * z, lp[1] - dy * z, lp[2] - z)  # hit point -> light
+        e = self._inv_dir_len[idx]  # hit point -> eye is -d / |d|
+        hx, hy, hz = _unit(lx - dx * e, ly - dy * e, lz - e)  # half vector (light + eye)
+        lambert = np.clip(nx * lx + ny * ly + nz * lz, 0.0, 1.0)
+        spec = _power(np.clip(nx * hx + ny * hy + nz * hz, 0.0, 1.0), self.shininess)
         spec *= lambert > 0
-        color = albedo * (self.ambient + self.diffuse * lambert)[:, None]
-        color += (self.specular * spec)[:, None]
-        normal[idx] = n
-        rgb[idx] = np.clip(color * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        spec *= self.specular
+        diffuse = self.ambient + self.diffuse * lambert
+        out_n = np.empty((idx.size, 3), np.float32)
+        out_rgb = np.empty((idx.size, 3), np.uint8)
+        for ch, comp in enumerate((nx, ny, nz)):
+            out_n[:, ch] = comp
+            c = albedo[:, ch] * diffuse
+            c += spec
+            c *= 255.0
+            c += 0.5
+            out_rgb[:, ch] = np.clip(c, 0, 255)  # assignment truncates like astype(uint8)
+        normal[idx] = out_n
+        rgb[idx] = out_rgb
+
+
+def _unit(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Components of the vectors (x, y, z) scaled to unit length (zero vectors stay zero)."""
+    inv = np.sqrt(x * x + y * y + z * z)
+    np.maximum(inv, 1e-12, out=inv)
+    np.divide(1.0, inv, out=inv)
+    return x * inv, y * inv, z * inv
 
 
 def _normalized(v: np.ndarray) -> np.ndarray:
     """Rows of ``v`` scaled to unit length (zero rows stay zero)."""
-    length = np.sqrt(np.einsum("ij,ij->i", v, v))
-    return v / np.maximum(length, 1e-12)[:, None]
+    inv = np.sqrt(np.einsum("ij,ij->i", v, v))
+    np.maximum(inv, 1e-12, out=inv)
+    np.divide(1.0, inv, out=inv)
+    return v * inv[:, None]
 
 
 def _power(x: np.ndarray, exponent: float) -> np.ndarray:

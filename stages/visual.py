@@ -406,6 +406,13 @@ class EpisodeRenders:
                 grip_ids.extend(parts.get(ln, []))
         self._seed_ids = np.array(sorted(set(seed_ids)), dtype=np.int32)
         self._grip_ids = np.array(sorted(set(grip_ids)), dtype=np.int32)
+        # part id -> bool lookup tables (index = id + 1, so that -1 "no hit" maps to False): one
+        # gather per frame instead of np.isin's sort-based test.
+        n_ids = m.exo.first_part_id + len(m.exo.part_names) + 1
+        self._seed_lut = np.zeros(n_ids, bool)
+        self._seed_lut[self._seed_ids + 1] = True
+        self._grip_lut = np.zeros(n_ids, bool)
+        self._grip_lut[self._grip_ids + 1] = True
 
     def _poses(self, parts: dict[str, dict[str, list[int]]], poses: dict[str, dict[str, np.ndarray]], i: int
                ) -> dict[int, np.ndarray]:
@@ -418,8 +425,9 @@ class EpisodeRenders:
 
     def exo(self, i: int) -> ExoFrame:
         r = self._exo.render(self._poses(self._exo_parts, self._exo_poses, i), shade=False)
-        seed = np.isin(r.part_id, self._seed_ids) if self._seed_ids.size else r.mask
-        grip = np.isin(r.part_id, self._grip_ids) if self._grip_ids.size else None
+        ids = r.part_id + 1
+        seed = self._seed_lut[ids] if self._seed_ids.size else r.mask
+        grip = self._grip_lut[ids] if self._grip_ids.size else None
         return ExoFrame(mask=r.mask, seed_mask=seed, depth_m=r.depth_m, grip_mask=grip)
 
     def robot(self, i: int) -> RobotFrame:
