@@ -41,7 +41,7 @@ compare:  ## make compare A=<dataset> B=<dataset> OUT=<folder>
 	$(PY) -m compare $(A) $(B) --out $(OUT) $(ARGS)
 
 eval-policy:  ## make eval-policy CKPT=<.../pretrained_model> DATASET=<converted dataset> -> eval.json next to CKPT
-	$(PY) -m lerobot_policy_rise2.evaluate --checkpoint $(CKPT) --dataset-root $(DATASET) $(ARGS)
+	$(PY) -m lerobot_policy_rise2.evaluate --checkpoint $(CKPT) --dataset-root $(if $(filter $(SAMPLE_DIR),$(DATASET)),$(OUT),$(DATASET)) $(ARGS)
 
 compare-policies:  ## RISE-2 vs LeRobot's diffusion on the converted sample, same step budget (CPU, ~15 min)
 	DATASET=$(if $(filter $(SAMPLE_DIR),$(DATASET)),outputs/sample,$(DATASET)) bash policies/rise2/scripts/compare_with_diffusion.sh $(ARGS)

@@ -338,6 +338,21 @@ def format_report(results: dict[str, Any]) -> str:
         vals = [f"{results['policies'][p]['eval'][f'mean_{k}']:.1f}" for p in pols]
         vals += [f"{refs[r][f'mean_{k}']:.1f}" for r in refs]
         lines.append(row(label, vals))
+    fit = [p for p in pols if "eval_fit" in results["policies"][p]]
+    if fit:
+        eps = results["policies"][fit[0]]["eval_fit"].get("episodes")
+        lines.append(f"fit check on training episode(s) {eps} (translation mm / rotation deg / gripper mm):")
+        vals = []
+        for p in pols:
+            ev = results["policies"][p].get("eval_fit")
+            vals.append(
+                "-"
+                if ev is None
+                else "{:.0f}/{:.1f}/{:.1f}".format(
+                    ev["mean_translation_err_mm"], ev["mean_rotation_err_deg"], ev["mean_gripper_err_mm"]
+                )
+            )
+        lines.append(row("  mean over the horizon", vals))
     lines.append("")
     lines.append("per horizon step (translation mm / rotation deg / gripper mm):")
     H = max(len(results["policies"][p]["eval"]["translation_err_mm"]) for p in pols) if pols else 0
@@ -520,6 +535,16 @@ def cmd_run(a: argparse.Namespace) -> dict[str, Any]:
         print(f"[{pol}] evaluating on episodes {a.eval_episodes}", flush=True)
         meas = run_measured(eval_cmd, run_dir / "eval.log")
         entry["eval"] = {**json.loads((run_dir / "eval" / "eval.json").read_text()), **meas}
+        if a.fit_episodes:
+            # the same metric on a training episode: tells "has not fitted yet" apart from "does not generalise"
+            fit_cmd = [*eval_cmd[: eval_cmd.index("--episodes")], "--episodes", *map(str, a.fit_episodes)]
+            fit_cmd += ["--out", str(run_dir / "eval_fit"), "--frame-stride", str(a.fit_frame_stride)]
+            commands.append(shlex.join(fit_cmd))
+            print(f"[{pol}] evaluating on training episodes {a.fit_episodes} (fit check)", flush=True)
+            meas = run_measured(fit_cmd, run_dir / "eval_fit.log")
+            entry["eval_fit"] = {**json.loads((run_dir / "eval_fit" / "eval.json").read_text()), **meas}
+        else:
+            entry.pop("eval_fit", None)
         if a.bench_frames > 0:
             print(f"[{pol}] select_action latency", flush=True)
             meas = run_measured(bench_cmd, run_dir / "bench.log")
@@ -552,6 +577,8 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--train-episodes", type=int, nargs="+", default=[0, 1])
     r.add_argument("--eval-episodes", type=int, nargs="+", default=[2])
     r.add_argument("--eval-frame-stride", type=int, default=1, help="evaluate every n-th held-out frame")
+    r.add_argument("--fit-episodes", type=int, nargs="*", default=[0], help="training episodes for the fit check")
+    r.add_argument("--fit-frame-stride", type=int, default=2, help="frame stride of the fit check")
     r.add_argument("--eval-max-frames", type=int, default=None, help="cap on evaluated frames (quick checks)")
     r.add_argument("--workspace-min", type=float, nargs=3, default=list(SAMPLE_WORKSPACE_MIN))
     r.add_argument("--workspace-max", type=float, nargs=3, default=list(SAMPLE_WORKSPACE_MAX))
