@@ -36,6 +36,16 @@ def dimension_distance(x: np.ndarray, y: np.ndarray) -> dict[str, float]:
     }
 
 
+def summary_quantiles(x: np.ndarray) -> dict[str, float]:
+    """5/25/50/75/95 % quantiles and the mean of the finite values ({} when there are none)."""
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {}
+    q = np.quantile(x, [0.05, 0.25, 0.5, 0.75, 0.95])
+    return {"p05": float(q[0]), "p25": float(q[1]), "median": float(q[2]), "p75": float(q[3]), "p95": float(q[4]),
+            "mean": float(x.mean())}
+
+
 def quantile_table(x: np.ndarray) -> dict[str, float]:
     """The quantiles shown next to each per-dimension histogram."""
     x = x[np.isfinite(x)]

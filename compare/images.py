@@ -17,6 +17,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from compare.distances import summary_quantiles
+
 FEATURE_SIZE = 64
 """Side of the square frame classifier features are computed on (area-resized, aspect not kept)."""
 
@@ -100,9 +102,9 @@ class ImageAccumulator:
         return {
             "frames": len(self.brightness),
             "resolution_hw": list(self.resolution) if self.resolution else None,
-            "brightness": _quantiles(np.asarray(self.brightness)),
-            "sharpness_laplacian_var": _quantiles(np.asarray(self.sharpness)),
-            "saturation": _quantiles(np.asarray(self.saturation)),
+            "brightness": summary_quantiles(np.asarray(self.brightness)),
+            "sharpness_laplacian_var": summary_quantiles(np.asarray(self.sharpness)),
+            "saturation": summary_quantiles(np.asarray(self.saturation)),
             "channel_mean": [float((hist[c] * (np.arange(COLOR_BINS) * 8 + 4)).sum()) for c in range(3)],
             "color_hist": hist.tolist(),
         }
@@ -136,9 +138,9 @@ class DepthAccumulator:
         return {
             "frames": len(self.valid_fraction),
             "encodable_range_mm": [self.range_mm[0], self.range_mm[1] if np.isfinite(self.range_mm[1]) else None],
-            "valid_fraction": _quantiles(np.asarray(self.valid_fraction)),
-            "in_box_fraction": _quantiles(np.asarray(self.box_fraction)) if self.box_fraction else None,
-            "median_depth_mm": _quantiles(np.asarray(self.median_mm)),
+            "valid_fraction": summary_quantiles(np.asarray(self.valid_fraction)),
+            "in_box_fraction": summary_quantiles(np.asarray(self.box_fraction)) if self.box_fraction else None,
+            "median_depth_mm": summary_quantiles(np.asarray(self.median_mm)),
             "hist_all_edges_mm": np.linspace(*self.hist_range_mm, DEPTH_BINS + 1).tolist(),
             "hist_all": (self.hist_all / max(self.hist_all.sum(), 1)).tolist(),
             "hist_box_edges_mm": np.linspace(*self.box_range_mm, DEPTH_BINS + 1).tolist(),
@@ -146,13 +148,6 @@ class DepthAccumulator:
         }
 
 
-def _quantiles(x: np.ndarray) -> dict[str, float]:
-    x = x[np.isfinite(x)]
-    if x.size == 0:
-        return {}
-    q = np.quantile(x, [0.05, 0.25, 0.5, 0.75, 0.95])
-    return {"p05": float(q[0]), "p25": float(q[1]), "median": float(q[2]), "p75": float(q[3]), "p95": float(q[4]),
-            "mean": float(x.mean())}
 
 
 class WorkspaceBox:

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from compare.distances import summary_quantiles
 from compare.loading import LoadedDataset
 
 _OURS_RE = re.compile(r"^(?P<arm>.+?)_tcp_(?P<ax>[xyz])_m$")
@@ -85,13 +86,6 @@ def pair_arms(la: list[ArmLayout], lb: list[ArmLayout]) -> list[tuple[ArmLayout,
     return pairs
 
 
-def _quantiles(x: np.ndarray) -> dict[str, float]:
-    x = x[np.isfinite(x)]
-    if x.size == 0:
-        return {}
-    q = np.quantile(x, [0.05, 0.25, 0.5, 0.75, 0.95])
-    return {"p05": float(q[0]), "p25": float(q[1]), "median": float(q[2]), "p75": float(q[3]), "p95": float(q[4]),
-            "mean": float(x.mean())}
 
 
 def derivatives(d: LoadedDataset, cols: np.ndarray) -> dict[str, np.ndarray]:
@@ -158,7 +152,7 @@ def gripper_events(d: LoadedDataset, width: np.ndarray, lo: float, hi: float) ->
         "closes": int(sum(closes)),
         "opens": int(sum(opens)),
         "events_per_minute": float(total / minutes) if minutes > 0 else None,
-        "width": _quantiles(width),
+        "width": summary_quantiles(width),
     }
 
 
@@ -219,8 +213,8 @@ def kinematic_stats(a: LoadedDataset, b: LoadedDataset, state_key: str, action_k
                 "unit": arm_a.unit,
             }
             da, db = derivatives(a, pa), derivatives(b, pb)
-            entry["smoothness"] = {k: {"a": _quantiles(da[k]), "b": _quantiles(db[k])} for k in da}
-            entry["ldlj"] = {"a": _quantiles(ldlj(a, pa)), "b": _quantiles(ldlj(b, pb))}
+            entry["smoothness"] = {k: {"a": summary_quantiles(da[k]), "b": summary_quantiles(db[k])} for k in da}
+            entry["ldlj"] = {"a": summary_quantiles(ldlj(a, pa)), "b": summary_quantiles(ldlj(b, pb))}
             entry["_series"] = {"pos_a": pa, "pos_b": pb, "deriv_a": da, "deriv_b": db}
         if arm_a.gripper is not None and arm_b.gripper is not None:
             ga, gb = sa[:, arm_a.gripper], sb[:, arm_b.gripper]
