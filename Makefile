@@ -12,14 +12,21 @@ ARGS ?=
 setup:  ## system packages (as root, when missing), .venv/, project + RISE-2 plugin editable
 	@bash scripts/setup.sh
 
+SAMPLE_OUT = $(if $(filter outputs/$(DATASET_NAME),$(OUT)),$(SAMPLE_DIR),$(OUT))
+CALIBRATION ?=
+
+# The sample: recordings + ground truth, then its calibration session (board, zero pose, play).
 $(SAMPLE_DIR)/dataset.yaml:
 	$(PY) -m sample --out $(SAMPLE_DIR)
+	$(PY) -m calibrate.sample_session $(SAMPLE_DIR)
 
-sample:  ## write the embedded sample recording (+ ground_truth/) to OUT (default data/sample)
-	$(PY) -m sample --out $(if $(filter outputs/$(DATASET_NAME),$(OUT)),$(SAMPLE_DIR),$(OUT)) $(ARGS)
+sample:  ## write the embedded sample (+ ground_truth/, calibration session) to OUT (default data/sample)
+	$(PY) -m sample --out $(SAMPLE_OUT) $(ARGS)
+	$(PY) -m calibrate.sample_session $(SAMPLE_OUT)
 
 adapt: $(if $(filter $(SAMPLE_DIR),$(DATASET)),$(SAMPLE_DIR)/dataset.yaml)  ## convert DATASET (default: the sample) into OUT
-	$(PY) -m pipeline adapt $(DATASET) $(OUT) --overwrite $(if $(WORKERS),--workers $(WORKERS)) $(ARGS)
+	$(PY) -m pipeline adapt $(DATASET) $(OUT) --overwrite $(if $(WORKERS),--workers $(WORKERS)) \
+	  $(if $(CALIBRATION),--calibration $(CALIBRATION)) $(ARGS)
 
 test:  ## the test suite
 	$(PY) -m pytest $(ARGS)

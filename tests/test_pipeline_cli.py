@@ -138,3 +138,15 @@ def test_visual_options_merge_yaml_and_overrides_and_reject_typos() -> None:
         visual_config(replace(cfg, extra={}), ["refien=none"])
     with pytest.raises(InputError, match="KEY=VALUE"):
         visual_config(cfg, ["refine"])
+
+
+def test_calibration_flag_replaces_the_datasets_calibration(tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    ds = write_fake_dataset(tmp_path / "ds", [[8]])
+    other = tmp_path / "refined.yaml"
+    other.write_text((ds / "calibration.yaml").read_text().replace("joint_sign: [1, 1, 1, 1, 1, 1, 1]",
+                                                                   "joint_sign: [1, 1, 1, 3, 1, 1, 1]"))
+    assert main(["adapt", str(ds), str(tmp_path / "out"), "--workers", "0", "--calibration", str(other)]) \
+        == EXIT_INPUT_ERROR
+    line = one_error_line(capsys)
+    assert "refined.yaml" in line and "key arms.left.joint_sign" in line  # the given file was read, not DATASET's
