@@ -295,12 +295,17 @@ def test_raw_colour_wins_when_both_topics_are_present(tmp_path: Path) -> None:
     np.testing.assert_array_equal(ep.rgb, np.stack([rgb_pattern(0), rgb_pattern(1)]))
 
 
-def test_interpolation_takes_the_short_way_across_the_wrap_seam() -> None:
-    """Two readings either side of a joint's 2 pi seam: the frame between them lies near the seam."""
-    from kinematics.mapping import wrap_to_range
+def test_interpolation_takes_the_short_way_across_the_wrap_seam(tmp_path: Path) -> None:
+    """Readings either side of a limitless joint's seam (+-pi): the frame between them lies at the seam."""
+    lower = np.full(7, -np.pi)
 
-    lower = np.full(7, -np.pi)  # a joint without limits wraps at +-pi
-    q_a, q_b = np.full(7, np.pi - 0.02), np.full(7, -np.pi + 0.02)  # 0.04 rad apart across the seam
-    step = wrap_to_range(q_b - q_a, lower)
-    mid = wrap_to_range(q_a + 0.5 * step, lower)
-    np.testing.assert_allclose(np.abs(mid), np.pi, atol=1e-12)  # not 0, where a naive blend would land
+    def enc(t_rel_ns: int) -> np.ndarray:
+        v = np.full(8, np.pi - 0.02 if t_rel_ns < 0 else -np.pi + 0.02)  # 0.04 rad apart across the seam
+        v[7] = 0.7
+        return v
+
+    w = write_recording(tmp_path / "w.mcap", n_frames=1, encoders=enc, joint_times_ns=[T0_NS - 10 * MS,
+                                                                                        T0_NS + 10 * MS])
+    ep = ingest_episode(scan_episodes(w.path)[0], config(), calibration(zero_rad=0.0), {"left": lower})
+    # Midway the short way round is the seam itself (+-pi); a plain blend of the mapped values gives 0.
+    np.testing.assert_allclose(np.abs(ep.joints_rad["left"][0]), np.pi, atol=1e-12)
