@@ -15,14 +15,17 @@ setup:  ## system packages (as root, when missing), .venv/, project + RISE-2 plu
 SAMPLE_OUT = $(if $(filter outputs/$(DATASET_NAME),$(OUT)),$(SAMPLE_DIR),$(OUT))
 CALIBRATION ?=
 
-# The sample: recordings + ground truth, then its calibration session (board, zero pose, play).
+# The sample: recordings + ground truth, then its calibration session (board, zero pose, play),
+# then the robot play dataset in <sample>/play (ControlNet refiner training; not read by `make adapt`).
 $(SAMPLE_DIR)/dataset.yaml:
 	$(PY) -m sample --out $(SAMPLE_DIR)
 	$(PY) -m calibrate.sample_session $(SAMPLE_DIR)
+	$(PY) -m sample.play --out $(SAMPLE_DIR)/play
 
-sample:  ## write the embedded sample (+ ground_truth/, calibration session) to OUT (default data/sample)
+sample:  ## write the embedded sample (+ ground_truth/, calibration session, play/) to OUT (default data/sample)
 	$(PY) -m sample --out $(SAMPLE_OUT) $(ARGS)
 	$(PY) -m calibrate.sample_session $(SAMPLE_OUT)
+	$(PY) -m sample.play --out $(SAMPLE_OUT)/play $(filter --short,$(ARGS))
 
 adapt: $(if $(filter $(SAMPLE_DIR),$(DATASET)),$(SAMPLE_DIR)/dataset.yaml)  ## convert DATASET (default: the sample) into OUT
 	$(PY) -m pipeline adapt $(DATASET) $(OUT) --overwrite $(if $(WORKERS),--workers $(WORKERS)) \
