@@ -1,4 +1,8 @@
-"""The real stages, registered for the DAG: scan -> ingest -> encoder_to_pose -> visual -> filter (-> write).
+"""The real stages, registered for the DAG: scan -> ingest -> encoder_to_pose -> filter -> visual (-> write).
+
+The visual adaptors read the filter's verdict: a rejected episode is not adapted at all, and a learned
+refiner generates only the frames the dataset keeps (keyframe sampling). Filtering is cheap (poses
+only); the price is that changing a filter option re-runs the visual stage.
 
 Each entry adapts a ``stages.*`` function to the DAG's calling convention and says which part of
 the configuration its output depends on, so that changing, say, ``min_episode_s`` re-runs only the
@@ -12,6 +16,8 @@ import functools
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from pipeline.cache import sha256_file
 from pipeline.dag import EpisodeSource, PipelineSpec, RunContext, ScanSpec, StageSpec
 
@@ -21,7 +27,7 @@ _INGEST_CODE = ("stages.ingest", "stages._mcap_source", "stages._mcap_decode", "
                 "kinematics.mapping")
 _POSE_CODE = ("stages.encoder_to_pose", "kinematics.chain", "kinematics.mapping", "kinematics.urdf")
 _VISUAL_CODE = ("stages.visual", "stages.masks", "stages.inpaint", "stages.overlay", "stages.refine",
-                "stages.depth_adapt", "render.renderer", "render.urdf_visuals", "kinematics.chain")
+                "stages.depth_adapt", "render.renderer", "render.urdf_visuals", "render.diffusion", "kinematics.chain")
 
 
 # ── per-process resources (built once per worker, not per episode) ──
@@ -110,12 +116,27 @@ def passthrough_fingerprint(ctx: RunContext) -> dict[str, Any]:
     return {"mode": "passthrough"}
 
 
+def weights_fingerprint(folder: str) -> list[list[Any]] | None:
+    """(relative path, size, mtime_ns) of every file under a weights folder: a retrained or replaced model
+    changes the key, without hashing gigabytes."""
+    root = Path(folder)
+    if not folder or not root.is_dir():
+        return None
+    return [[str(p.relative_to(root)), p.stat().st_size, p.stat().st_mtime_ns]
+            for p in sorted(root.rglob("*")) if p.is_file()]
+
+
 def visual_fingerprint(ctx: RunContext) -> dict[str, Any]:
     ref = ctx.dataset_root / "reference.mcap"
-    return {"mode": ctx.options.get("visual", "passthrough"), "pose": pose_fingerprint(ctx),
-            "exo_urdf": urdf_fingerprint(ctx.config.exoskeleton_urdf),
-            "reference": ctx.options.get("reference_sha256") if ref.is_file() else None,
-            "visual_config": ctx.options.get("visual_config")}
+    vcfg = ctx.options.get("visual_config") or {}
+    out = {"mode": ctx.options.get("visual", "passthrough"), "pose": pose_fingerprint(ctx),
+           "exo_urdf": urdf_fingerprint(ctx.config.exoskeleton_urdf),
+           "reference": ctx.options.get("reference_sha256") if ref.is_file() else None,
+           "visual_config": vcfg}
+    if vcfg.get("refine") == "controlnet":
+        cn = vcfg.get("controlnet") or {}
+        out["weights"] = {k: weights_fingerprint(cn.get(k, "")) for k in ("base_model", "controlnet")}
+    return out
 
 
 def filter_fingerprint(ctx: RunContext) -> dict[str, Any]:
@@ -155,11 +176,17 @@ def passthrough_stage(ctx: RunContext, source: EpisodeSource, ingested: Any) -> 
     return passthrough(ingested)
 
 
-def adapt_visual_stage(ctx: RunContext, source: EpisodeSource, ingested: Any) -> Any:
+def adapt_visual_stage(ctx: RunContext, source: EpisodeSource, ingested: Any, verdict: Any) -> Any:
+    from schemas.episode import VisualEpisode
     from stages.visual import VisualConfig, visual_episode
 
+    if not verdict.keep:  # not written: nothing to adapt
+        h, w = ingested.rgb.shape[1:3]
+        return VisualEpisode(rgb=np.zeros((0, h, w, 3), np.uint8), depth_mm=np.zeros((0, h, w), np.uint16),
+                             human_mask=np.zeros((0, h, w), bool), robot_mask=np.zeros((0, h, w), bool))
     return visual_episode(ingested, ctx.config, ctx.calibration, reference=reference_scene(ctx),
-                          visual=VisualConfig.from_dict(ctx.options.get("visual_config")))
+                          visual=VisualConfig.from_dict(ctx.options.get("visual_config")),
+                          frame_keep=verdict.frame_keep)
 
 
 def filter_stage(ctx: RunContext, source: EpisodeSource, ingested: Any, pose: Any) -> Any:
@@ -186,7 +213,7 @@ def default_pipeline(visual: str = "passthrough") -> PipelineSpec:
         visual_stage = StageSpec("visual", ("ingest",), passthrough_stage, passthrough_fingerprint,
                                  code_modules=("stages.passthrough",))
     else:
-        visual_stage = StageSpec("visual", ("ingest",), adapt_visual_stage, visual_fingerprint,
+        visual_stage = StageSpec("visual", ("ingest", "filter"), adapt_visual_stage, visual_fingerprint,
                                  code_modules=_VISUAL_CODE)
     return PipelineSpec(
         scan=ScanSpec(scan_file, scan_fingerprint, code_modules=_INGEST_CODE[:3]),
@@ -194,9 +221,9 @@ def default_pipeline(visual: str = "passthrough") -> PipelineSpec:
             StageSpec("ingest", (), ingest_stage, ingest_fingerprint, code_modules=_INGEST_CODE,
                       summarize=summarize_ingest),
             StageSpec("encoder_to_pose", ("ingest",), pose_stage, pose_fingerprint, code_modules=_POSE_CODE),
-            visual_stage,
             StageSpec("filter", ("ingest", "encoder_to_pose"), filter_stage, filter_fingerprint,
                       code_modules=("stages.filter",), summarize=summarize_filter),
+            visual_stage,
         ),
         write_inputs={"ingested": "ingest", "pose": "encoder_to_pose", "visual": "visual", "verdict": "filter"},
     )

@@ -13,6 +13,7 @@ With ``overwrite`` an existing OUT is swapped out only after the new dataset is 
 from __future__ import annotations
 
 import contextlib
+import copy
 import importlib.metadata
 import json
 import os
@@ -114,28 +115,50 @@ def project_version() -> str:
     return version
 
 
-def visual_config(config: DatasetConfig, overrides: Sequence[str]) -> dict[str, Any]:
+WEIGHT_KEYS = ("base_model", "controlnet")
+
+
+def visual_config(config: DatasetConfig, overrides: Sequence[str], root: Path | None = None) -> dict[str, Any]:
     """The visual adaptor's options: dataset.yaml's ``visual:`` mapping, then ``KEY=VALUE`` overrides.
 
     Dotted keys reach nested options (``masks.exo_dilate_px=4``); values parse as YAML scalars
     (``refine=mask-only``, ``depth.denoise=true``). Checked here, so a typo fails before any work.
+    Weight paths (``controlnet.base_model``, ``controlnet.controlnet``) in dataset.yaml are relative to
+    its folder ``root``, those given on the command line to the working directory; with
+    ``refine: controlnet`` both must exist.
     """
     import yaml
 
     from stages.visual import VisualConfig
 
-    merged: dict[str, Any] = dict(config.extra.get("visual") or {})
+    merged: dict[str, Any] = copy.deepcopy(dict(config.extra.get("visual") or {}))
+    cn = merged.get("controlnet")
+    if isinstance(cn, dict) and root is not None:
+        for k in WEIGHT_KEYS:
+            if cn.get(k):
+                cn[k] = str((root / str(cn[k])).expanduser().absolute())
     for item in overrides:
         key, sep, raw = item.partition("=")
         if not sep or not key:
             raise InputError(f"expected KEY=VALUE, got {item!r}", key="--visual-set")
         value = yaml.safe_load(raw)
         *parents, leaf = key.split(".")
+        if parents == ["controlnet"] and leaf in WEIGHT_KEYS and value:
+            value = str(Path(str(value)).expanduser().absolute())
         node = merged
         for part in parents:
             node = node.setdefault(part, {})
         node[leaf] = value
-    return VisualConfig.from_dict(merged).to_dict()
+    vcfg = VisualConfig.from_dict(merged)
+    if vcfg.refine == "controlnet":
+        for k in WEIGHT_KEYS:
+            folder = getattr(vcfg.controlnet, k)
+            if not folder:
+                raise InputError("refine 'controlnet' needs a local weights folder here", key=f"visual.controlnet.{k}")
+            if not Path(folder).is_dir():
+                raise InputError("weights folder not found (nothing is downloaded)", file=folder,
+                                 key=f"visual.controlnet.{k}")
+    return vcfg.to_dict()
 
 
 def jsonable(obj: Any) -> Any:
@@ -316,7 +339,7 @@ def adapt(dataset: str | Path, out: str | Path, options: AdaptOptions | None = N
         hashes = {f: cache.file_sha256(f) for f in files}
         ctx = RunContext(dataset_root=dataset, config=config, calibration=calibration, salvage=opts.salvage,
                          options={"visual": opts.visual,
-                                  "visual_config": visual_config(config, opts.visual_options),
+                                  "visual_config": visual_config(config, opts.visual_options, dataset),
                                   "reference_sha256": hashes.get(paths.reference_mcap) if paths.reference_mcap
                                   else None})
         report = RunReport(output=str(out), repo_id=repo_id, cache_dir=str(cache_dir) if opts.use_cache else None)

@@ -1,8 +1,9 @@
 """Image adaptor, step 3: make the rendered robot look like it belongs in the recorded scene.
 
 The paper refines the render with a ControlNet-guided Stable Diffusion model trained on robot play
-data; that is a later issue and has its slot here (:class:`ControlNetRefiner`). The default is a
-**classical harmonisation** that follows the camera, not a learned appearance:
+data: :class:`ControlNetRefiner` (``refine: controlnet``, local weights, :mod:`render.diffusion`;
+trained with ``python -m controlnet train``). The default is a **classical harmonisation** that
+follows the camera, not a learned appearance:
 
 * *exposure*: the render's brightness is scaled with the scene's mean luminance relative to the
   episode's first frame, so auto-exposure drifts and lighting changes during an episode carry over
@@ -19,7 +20,7 @@ data; that is a later issue and has its slot here (:class:`ControlNetRefiner`). 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -106,21 +107,152 @@ class NoRefine:
         return robot_rgb
 
 
-class ControlNetRefiner:
-    """Slot for the paper's ControlNet-guided Stable Diffusion refinement (a later issue)."""
+@dataclass(frozen=True)
+class ControlNetConfig:
+    """Options of ``refine: controlnet`` (the ``controlnet:`` mapping of dataset.yaml's ``visual:``).
 
-    def __init__(self, checkpoint: str | None = None) -> None:
-        raise InputError("refine 'controlnet' is not implemented yet; use 'harmonise', 'mask-only' or 'none'")
+    base_model: local Stable Diffusion 1.5 folder in diffusers' layout; controlnet: local ControlNet
+    folder (``python -m controlnet train``'s ``controlnet/``). Relative paths in dataset.yaml are
+    relative to it. steps / guidance_scale / scheduler: the paper's 50 DDPM steps at guidance 9.0.
+    short_side: working resolution's short side in px (0 = as the ControlNet was trained, from its
+    ``airexo_refine.json``, else the frame's own; -1 = the frame's own), aspect ratio kept and padded
+    to the UNet's multiple; prompt: "" = as trained, else the paper's. seed: the episode's shared
+    initial (and per-step) noise. blend:
+    weight of the previous frame's latent at each of the first ``blend_until`` of the steps (0 = off).
+    batch_size: frames per UNet call. device / dtype: ``auto`` = CUDA + fp16 when present, else CPU +
+    fp32; compile: ``torch.compile`` the UNet and ControlNet (``auto`` = on CUDA only).
+    """
+
+    base_model: str = ""
+    controlnet: str = ""
+    prompt: str = ""  # "" = the paper's prompt (render.diffusion.PAPER_PROMPT)
+    negative_prompt: str = ""
+    steps: int = 50
+    guidance_scale: float = 9.0
+    scheduler: str = "ddpm"
+    conditioning_scale: float = 1.0
+    short_side: int = 0
+    seed: int = 0
+    blend: float = 0.3
+    blend_until: float = 0.7
+    batch_size: int = 4
+    device: str = "auto"
+    dtype: str = "auto"
+    compile: str = "auto"
+
+
+_LOADED: dict[tuple, tuple] = {}
+"""(base, controlnet, device, dtype, compile) -> (models, sampler cache): loading SD takes seconds and
+gigabytes, so a process keeps the last one for all its episodes."""
+
+
+def _load(cfg: ControlNetConfig) -> tuple[Any, Any, Any]:
+    import torch
+
+    from render import diffusion as dm
+
+    if not cfg.base_model:
+        raise InputError("refine 'controlnet' needs controlnet.base_model: a local Stable Diffusion 1.5 folder",
+                         key="visual.controlnet.base_model")
+    if not cfg.controlnet:
+        raise InputError("refine 'controlnet' needs controlnet.controlnet: a local ControlNet folder "
+                         "(python -m controlnet train writes one)", key="visual.controlnet.controlnet")
+    device = dm.pick_device(cfg.device)
+    dtype = dm.pick_dtype(cfg.dtype, device)
+    compile_on = cfg.compile == "on" or (cfg.compile == "auto" and device.type == "cuda")
+    key = (cfg.base_model, cfg.controlnet, str(device), str(dtype), compile_on)
+    if key not in _LOADED:
+        _LOADED.clear()
+        models = dm.load_base(cfg.base_model)
+        models.controlnet = dm.load_controlnet(cfg.controlnet)
+        models.to(device, dtype)
+        if compile_on:
+            models.unet = torch.compile(models.unet)
+            models.controlnet = torch.compile(models.controlnet)
+        _LOADED[key] = (models, device, dtype)
+    return _LOADED[key]
+
+
+class ControlNetRefiner:
+    """The paper's refiner: ControlNet-guided Stable Diffusion on the robot render, composited in the robot mask.
+
+    One per episode, frames in order (its temporal state is the episode's noise and the previous
+    refined frame's latent trajectory). Only frames flagged ``selected`` (those the dataset keeps)
+    are generated; the others get the classical :class:`Harmoniser` so QA videos stay complete.
+    The returned image equals the render outside the robot mask, so the overlay's z-test decides alone
+    what of the generated robot shows.
+    """
+
+    def __init__(self, config: ControlNetConfig | None = None) -> None:
+        from render import diffusion as dm
+
+        self.config = cfg = config or ControlNetConfig()
+        self.batch_size = max(1, int(cfg.batch_size))
+        self.models, self.device, self.dtype = _load(cfg)
+        trained = dm.read_refine_meta(cfg.controlnet)
+        self.short_side = int(trained.get("short_side", 0)) if cfg.short_side == 0 else max(0, cfg.short_side)
+        self.sampler = dm.ControlNetSampler(
+            self.models, prompt=cfg.prompt or trained.get("prompt") or dm.PAPER_PROMPT,
+            negative_prompt=cfg.negative_prompt,
+            steps=cfg.steps, guidance_scale=cfg.guidance_scale, scheduler=cfg.scheduler, device=self.device,
+            dtype=self.dtype, conditioning_scale=cfg.conditioning_scale)
+        self.fallback = Harmoniser()
+        self._fit: Any = None
+        self._noise: Any = None
+        self._previous: list[Any] | None = None
+        self.frames_generated = 0
 
     def __call__(self, robot_rgb: np.ndarray, robot_mask: np.ndarray, scene_rgb: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
+        return self.refine_batch(robot_rgb[None], robot_mask[None], scene_rgb[None], np.ones(1, bool))[0]
+
+    def refine_batch(self, robot_rgb: np.ndarray, robot_mask: np.ndarray, scene_rgb: np.ndarray,
+                     selected: np.ndarray) -> np.ndarray:
+        """(B, H, W, 3) renders, (B, H, W) robot masks, (B, H, W, 3) inpainted scenes, (B,) bool -> (B, H, W, 3)."""
+        from render import diffusion as dm
+
+        robot_rgb = np.asarray(robot_rgb, dtype=np.uint8)
+        robot_mask = np.asarray(robot_mask, dtype=bool)
+        out = np.stack([self.fallback(robot_rgb[j], robot_mask[j], scene_rgb[j]) for j in range(len(robot_rgb))])
+        todo = np.flatnonzero(np.asarray(selected, dtype=bool) & robot_mask.reshape(len(robot_mask), -1).any(axis=1))
+        if todo.size == 0:
+            return out
+        h, w = robot_rgb.shape[1:3]
+        if self._fit is None or (self._fit.height, self._fit.width) != (h, w):
+            self._fit = dm.FrameFit.for_frame(h, w, self.models.size_multiple, self.short_side)
+            self._noise = self.sampler.initial_noise(self._fit, self.config.seed)
+            self._previous = None
+        fit = self._fit
+        cond = dm.condition_images(robot_rgb[todo], robot_mask[todo], self.models.conditioning_channels)
+        cond_t = dm.to_tensor(fit.to_model(cond, interpolation="area"), self.device, self.dtype)
+        images, self._previous = self.sampler.sample(
+            cond_t, self._noise, seed=self.config.seed, blend=self.config.blend,
+            blend_until=self.config.blend_until, previous=self._previous)
+        gen = np.moveaxis(images.cpu().numpy(), 1, -1)
+        gen = fit.from_model(np.clip(gen * 255.0 + 0.5, 0, 255).astype(np.uint8))
+        for k, j in enumerate(todo):
+            m = robot_mask[j]
+            frame = robot_rgb[j].copy()
+            frame[m] = gen[k][m]
+            out[j] = frame
+        self.frames_generated += int(todo.size)
+        return out
+
+
+def refine_frames(refiner: Refiner, robot_rgb: np.ndarray, robot_mask: np.ndarray, scene_rgb: np.ndarray,
+                  selected: np.ndarray) -> np.ndarray:
+    """Refine a run of consecutive frames (stacked arrays) with any refiner; ``selected`` marks the frames
+    the dataset keeps (batch refiners may skip the rest; per-frame refiners see every frame in order)."""
+    batch = getattr(refiner, "refine_batch", None)
+    if batch is not None:
+        return batch(robot_rgb, robot_mask, scene_rgb, selected)
+    return np.stack([refiner(robot_rgb[j], robot_mask[j], scene_rgb[j]) for j in range(len(robot_rgb))])
 
 
 REFINERS = ("harmonise", "mask-only", "none", "controlnet")
 
 
-def make_refiner(name: str) -> Refiner:
-    """A fresh refiner (per episode: the harmoniser keeps temporal state) by name."""
+def make_refiner(name: str, controlnet: ControlNetConfig | None = None) -> Refiner:
+    """A fresh refiner (per episode: the harmoniser and the ControlNet keep temporal state) by name."""
     if name == "harmonise":
         return Harmoniser()
     if name == "mask-only":
@@ -128,5 +260,5 @@ def make_refiner(name: str) -> Refiner:
     if name == "none":
         return NoRefine()
     if name == "controlnet":
-        return ControlNetRefiner()
+        return ControlNetRefiner(controlnet)
     raise InputError(f"unknown refine mode {name!r}; expected one of {REFINERS}")

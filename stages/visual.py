@@ -41,7 +41,7 @@ from stages.depth_adapt import (
 from stages.inpaint import FirstSeen, InpaintConfig, make_inpainter, visible_for_learning
 from stages.masks import HumanMasker, MaskConfig, PersonSegmenter, dilate, make_segmenter, static_background_depth
 from stages.overlay import OverlayConfig, composite_visible
-from stages.refine import make_refiner
+from stages.refine import ControlNetConfig, make_refiner, refine_frames
 
 if TYPE_CHECKING:
     from schemas.calibration import Calibration
@@ -52,7 +52,8 @@ if TYPE_CHECKING:
 class VisualConfig:
     """Everything the visual chain can be told. Users mostly change ``refine`` and ``segmenter``.
 
-    refine: ``harmonise`` (default, classical), ``mask-only`` (flat silhouette), ``none`` (raw render).
+    refine: ``harmonise`` (default, classical), ``mask-only`` (flat silhouette), ``none`` (raw render),
+        ``controlnet`` (ControlNet-guided Stable Diffusion from local weights; options in ``controlnet``).
     segmenter: ``none`` (geometry only, default: fast and needs nothing), ``mediapipe``,
         ``mediapipe+hands`` (bundled models), ``sam2:<checkpoint>`` (local SAM-2).
     inpainter: ``temporal`` (default) or ``torchscript:<path>`` (a local learned video inpainter).
@@ -70,6 +71,7 @@ class VisualConfig:
     inpaint: InpaintConfig = field(default_factory=InpaintConfig)
     overlay: OverlayConfig = field(default_factory=OverlayConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
+    controlnet: ControlNetConfig = field(default_factory=ControlNetConfig)
     refine: str = "harmonise"
     segmenter: str = "none"
     inpainter: str = "temporal"
@@ -79,7 +81,8 @@ class VisualConfig:
     seed_links: tuple[str, ...] = ("link7",)
     grip_links: tuple[str, ...] = ("left_finger", "right_finger")
 
-    _NESTED = {"masks": MaskConfig, "inpaint": InpaintConfig, "overlay": OverlayConfig, "depth": DepthConfig}
+    _NESTED = {"masks": MaskConfig, "inpaint": InpaintConfig, "overlay": OverlayConfig, "depth": DepthConfig,
+               "controlnet": ControlNetConfig}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any] | None) -> VisualConfig:
@@ -226,6 +229,18 @@ def compute_masks(
     return first
 
 
+@dataclass
+class _Pending:
+    """A frame of pass B waiting for its refine batch."""
+
+    index: int
+    human_mask: np.ndarray
+    inpainted_rgb: np.ndarray
+    robot: RobotFrame
+    depth_mm: np.ndarray
+    visible: np.ndarray
+
+
 def iter_adapted(
     rgb: np.ndarray,
     depth_mm: np.ndarray,
@@ -235,8 +250,14 @@ def iter_adapted(
     reference: ReferenceScene | None,
     config: VisualConfig,
     profile: Profile | None = None,
+    frame_keep: np.ndarray | None = None,
 ) -> Iterator[AdaptedFrame]:
-    """Pass B, frame by frame: inpaint, refine, z-test composite, adapt depth."""
+    """Pass B, frame by frame: inpaint, refine, z-test composite, adapt depth.
+
+    Frames go to the refiner in runs of its ``batch_size`` (1 for the classical refiners);
+    ``frame_keep`` (N,) bool marks the frames the dataset will keep (a learned refiner generates
+    only those); None = all.
+    """
     prof = profile or Profile()
     n, h, w = depth_mm.shape
     inpainter = make_inpainter(
@@ -244,12 +265,30 @@ def iter_adapted(
         reference.rgb if reference is not None else None,
         reference.depth_mm if reference is not None else None,
     )
-    refiner = make_refiner(config.refine)
+    with prof.stage("refine"):
+        refiner = make_refiner(config.refine, config.controlnet)
+    batch_size = max(1, int(getattr(refiner, "batch_size", 1)))
+    keep = np.ones(n, bool) if frame_keep is None else np.asarray(frame_keep, dtype=bool)
+    if keep.shape != (n,):
+        raise ValueError(f"frame_keep has shape {keep.shape}, expected ({n},)")
     denoise = (TemporalDepthFilter(h, w, config.depth.denoise_frames, config.depth.denoise_sigma_per_m2)
                if config.depth.denoise else None)
     ep_ref = None
     if config.depth_fill == "reference":
         ep_ref = episode_reference_depth(depth_mm[0], human_mask[0], reference.depth_mm if reference else None)
+
+    def flush(pending: list[_Pending]) -> Iterator[AdaptedFrame]:
+        with prof.stage("refine"):
+            robot_rgb = refine_frames(
+                refiner, np.stack([p.robot.rgb for p in pending]), np.stack([p.robot.depth_m > 0 for p in pending]),
+                np.stack([p.inpainted_rgb for p in pending]), keep[[p.index for p in pending]])
+        for p, rr in zip(pending, robot_rgb, strict=True):
+            with prof.stage("overlay"):
+                out_rgb = composite_visible(p.inpainted_rgb, rr, p.visible, config.overlay.feather_px)
+            prof.frames += 1
+            yield AdaptedFrame(p.index, out_rgb, p.depth_mm, p.human_mask, p.visible, p.inpainted_rgb)
+
+    pending: list[_Pending] = []
     for i in range(n):
         mask = np.asarray(human_mask[i], dtype=bool)
         with prof.stage("inpaint"):
@@ -263,12 +302,14 @@ def iter_adapted(
             if not config.depth.robot_over_invalid:  # colour still shows the robot over depth holes
                 scene = np.where(mask, background, recorded)
                 visible = robot_in_front(robot.depth_m, scene, config.depth.robot_margin_mm)
-        with prof.stage("refine"):
-            robot_rgb = refiner(robot.rgb, robot.depth_m > 0, inp.rgb)
-        with prof.stage("overlay"):
-            out_rgb = composite_visible(inp.rgb, robot_rgb, visible, config.overlay.feather_px)
-        prof.frames += 1
-        yield AdaptedFrame(i, out_rgb, out_depth, mask, visible, inp.rgb)
+        # the inpainter may reuse its output buffer between frames: keep a copy while the frame waits
+        inp_rgb = inp.rgb if batch_size == 1 else np.array(inp.rgb, copy=True)
+        pending.append(_Pending(i, mask, inp_rgb, robot, out_depth, visible))
+        if len(pending) == batch_size:
+            yield from flush(pending)
+            pending = []
+    if pending:
+        yield from flush(pending)
 
 
 def adapt_visual(
@@ -281,12 +322,14 @@ def adapt_visual(
     out: VisualEpisode | None = None,
     profile: Profile | None = None,
     on_frame: Callable[[AdaptedFrame], None] | None = None,
+    frame_keep: np.ndarray | None = None,
 ) -> VisualEpisode:
     """Run the whole chain on one episode's frames and return the :class:`VisualEpisode`.
 
     rgb (N, H, W, 3) uint8 and depth_mm (N, H, W) uint16 are read-only inputs (may be memmaps);
     ``out`` may carry preallocated output arrays (memmaps) for rgb, depth_mm, human_mask and
-    robot_mask; ``on_frame`` sees every adapted frame (QA video, streaming writer).
+    robot_mask; ``on_frame`` sees every adapted frame (QA video, streaming writer); ``frame_keep``:
+    the frames the dataset keeps (see :func:`iter_adapted`).
     """
     cfg = config or VisualConfig()
     n, h, w = depth_mm.shape
@@ -306,7 +349,7 @@ def adapt_visual(
         close = getattr(segmenter, "close", None)
         if close is not None:
             close()
-    for fr in iter_adapted(rgb, depth_mm, out.human_mask, first, renders, reference, cfg, profile):
+    for fr in iter_adapted(rgb, depth_mm, out.human_mask, first, renders, reference, cfg, profile, frame_keep):
         out.rgb[fr.index] = fr.rgb
         out.depth_mm[fr.index] = fr.depth_mm
         out.robot_mask[fr.index] = fr.robot_mask
@@ -444,12 +487,14 @@ def visual_episode(
     out: VisualEpisode | None = None,
     profile: Profile | None = None,
     on_frame: Callable[[AdaptedFrame], None] | None = None,
+    frame_keep: np.ndarray | None = None,
 ) -> VisualEpisode:
     """The pipeline's entry point: adapt one ingested episode (image + depth adaptors).
 
     Needs the episode's frames and joints, the dataset config (URDFs, arm joint names), the
     calibration (``T_camera_base`` per arm) and optionally the empty-workspace reference
-    (:func:`stages.depth_adapt.reference_scene` of ``reference.mcap``'s frames).
+    (:func:`stages.depth_adapt.reference_scene` of ``reference.mcap``'s frames); ``frame_keep``: the
+    filter's kept frames (a learned refiner generates only those).
     """
     vcfg = visual or VisualConfig()
     prof = profile if profile is not None else Profile()
@@ -465,4 +510,5 @@ def visual_episode(
             seed_links=vcfg.seed_links,
             grip_links=vcfg.grip_links,
         )
-    return adapt_visual(ep.rgb, ep.depth_mm, renders, ep.intrinsics.fx, reference, vcfg, out, prof, on_frame)
+    return adapt_visual(ep.rgb, ep.depth_mm, renders, ep.intrinsics.fx, reference, vcfg, out, prof, on_frame,
+                        frame_keep)
