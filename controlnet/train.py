@@ -132,10 +132,9 @@ def train_controlnet(play: Sequence[str | Path], base: str | Path | dm.Diffusion
         print(f"[controlnet] {n_pairs} pairs of {cond_all.shape[2]}x{cond_all.shape[1]} (from {frame_hw[1]}x"
               f"{frame_hw[0]} frames), device {device}{', bf16 autocast' if amp else ''}", flush=True)
 
-    models.text_encoder.to(device).requires_grad_(False)
-    models.vae.to(device).requires_grad_(False)
-    models.unet.to(device).requires_grad_(False)
-    models.controlnet.to(device).train()
+    models.to(device)
+    dm.freeze_base(models)
+    models.controlnet.train()
     if opts.gradient_checkpointing:
         models.controlnet.enable_gradient_checkpointing()
         models.unet.enable_gradient_checkpointing()

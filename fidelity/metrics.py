@@ -6,7 +6,8 @@
   inside the region;
 * robot silhouette IoU, accumulated over all frames (sum of intersections / sum of unions);
 * depth error |adapted - true| (mm) over pixels valid (non-zero) in both, as an exact integer
-  histogram, so the median and 95th percentile over millions of pixels need O(1) memory.
+  histogram, so the median and 95th percentile over millions of pixels need O(1) memory;
+* temporal flicker of a refined robot (:func:`temporal_flicker`).
 """
 
 from __future__ import annotations
@@ -171,6 +172,27 @@ TARGETS: dict[str, tuple[str, float]] = {
     "depth_median_mm": ("<=", 5.0),
 }
 """The issue's targets (key -> comparison, threshold)."""
+
+
+def temporal_flicker(frames: np.ndarray, masks: np.ndarray) -> float:
+    """Mean absolute change (grey levels) between consecutive frames, over pixels inside both frames' masks.
+
+    frames (N, H, W, 3) uint8, masks (N, H, W) bool (e.g. the robot). Part of the change is real
+    motion: compare a refined sequence against the same measure of its conditioning render (or of
+    another refiner on the same renders), not against zero. 0.0 for fewer than two frames.
+    """
+    frames = np.asarray(frames)
+    masks = np.asarray(masks, dtype=bool)
+    total, count = 0.0, 0
+    for t in range(1, len(frames)):
+        both = masks[t] & masks[t - 1]
+        n = int(both.sum())
+        if n == 0:
+            continue
+        diff = np.abs(frames[t].astype(np.int16) - frames[t - 1].astype(np.int16))[both]
+        total += float(diff.mean()) * n
+        count += n
+    return total / count if count else 0.0
 
 
 def meets(key: str, value: float) -> bool | None:

@@ -295,11 +295,6 @@ def to_tensor(images: np.ndarray, device: torch.device | str, dtype: torch.dtype
 
 # ── sampling ────────────────────────────────────────────────────────
 
-def _generators(seed: int, n: int) -> list[torch.Generator]:
-    """``n`` CPU generators in the same state: frames drawing from them draw identical noise."""
-    return [torch.Generator("cpu").manual_seed(seed) for _ in range(n)]
-
-
 class ControlNetSampler:
     """Generates frames from condition images with a base model + ControlNet (no state between calls
     except what the caller passes: the episode's initial noise and the previous frame's trajectory)."""
@@ -335,7 +330,7 @@ class ControlNetSampler:
         self,
         condition: torch.Tensor,
         noise: torch.Tensor,
-        seed: int = 0,
+        seed: int | Sequence[int] = 0,
         blend: float = 0.0,
         blend_until: float = 1.0,
         previous: list[torch.Tensor] | None = None,
@@ -343,7 +338,8 @@ class ControlNetSampler:
         """Generate a batch of consecutive frames.
 
         condition: (B, C, H, W) in [0, 1]; noise: (1 or B, c, h, w) initial latents (expanded to B);
-        seed: the per-step DDPM noise, drawn identically for every frame; blend: weight of the
+        seed: the per-step DDPM noise, drawn identically for every frame (or one seed per frame:
+        independent noise, the ablation); blend: weight of the
         previous frame's latent at each step, applied during the first ``blend_until`` of the steps;
         previous: the latent trajectory (one tensor per step) of the frame before this batch.
         Returns images (B, 3, H, W) in [0, 1] and this batch's last frame's trajectory.
@@ -359,7 +355,10 @@ class ControlNetSampler:
         if self.use_guidance:
             text = torch.cat([self._uncond.expand(b, -1, -1), text])
             cond = torch.cat([cond, cond])
-        gens = _generators(seed, b)
+        seeds = [int(seed)] * b if isinstance(seed, int) else [int(x) for x in seed]
+        if len(seeds) != b:
+            raise ValueError(f"{len(seeds)} seeds for {b} frames")
+        gens = [torch.Generator("cpu").manual_seed(x) for x in seeds]
         step_kwargs: dict[str, Any] = {"generator": gens} if self.scheduler_name == "ddpm" else {"eta": 0.0}
         n_blend = int(round(blend_until * len(sched.timesteps))) if blend > 0 else 0
         trajectory: list[torch.Tensor] = []
@@ -389,6 +388,13 @@ class ControlNetSampler:
 
 
 # ── training step (shared by controlnet/ and the tests) ─────────────
+
+def freeze_base(models: DiffusionModels) -> None:
+    """Only the ControlNet learns: the UNet, VAE and text encoder get no gradients (the ControlNet recipe)."""
+    for net in (models.unet, models.vae, models.text_encoder):
+        net.requires_grad_(False)
+        net.eval()
+
 
 def training_loss(models: DiffusionModels, target: torch.Tensor, condition: torch.Tensor, text: torch.Tensor,
                   noise: torch.Tensor | None = None, timesteps: torch.Tensor | None = None,

@@ -117,7 +117,8 @@ class ControlNetConfig:
     short_side: working resolution's short side in px (0 = as the ControlNet was trained, from its
     ``airexo_refine.json``, else the frame's own; -1 = the frame's own), aspect ratio kept and padded
     to the UNet's multiple; prompt: "" = as trained, else the paper's. seed: the episode's shared
-    initial (and per-step) noise. blend:
+    initial (and per-step) noise; shared_noise: False draws each frame's noise independently (the
+    official code's behaviour, kept as an ablation: it flickers). blend:
     weight of the previous frame's latent at each of the first ``blend_until`` of the steps (0 = off).
     batch_size: frames per UNet call. device / dtype: ``auto`` = CUDA + fp16 when present, else CPU +
     fp32; compile: ``torch.compile`` the UNet and ControlNet (``auto`` = on CUDA only).
@@ -133,6 +134,7 @@ class ControlNetConfig:
     conditioning_scale: float = 1.0
     short_side: int = 0
     seed: int = 0
+    shared_noise: bool = True
     blend: float = 0.3
     blend_until: float = 0.7
     batch_size: int = 4
@@ -208,6 +210,8 @@ class ControlNetRefiner:
     def refine_batch(self, robot_rgb: np.ndarray, robot_mask: np.ndarray, scene_rgb: np.ndarray,
                      selected: np.ndarray) -> np.ndarray:
         """(B, H, W, 3) renders, (B, H, W) robot masks, (B, H, W, 3) inpainted scenes, (B,) bool -> (B, H, W, 3)."""
+        import torch
+
         from render import diffusion as dm
 
         robot_rgb = np.asarray(robot_rgb, dtype=np.uint8)
@@ -224,8 +228,13 @@ class ControlNetRefiner:
         fit = self._fit
         cond = dm.condition_images(robot_rgb[todo], robot_mask[todo], self.models.conditioning_channels)
         cond_t = dm.to_tensor(fit.to_model(cond, interpolation="area"), self.device, self.dtype)
+        if self.config.shared_noise:
+            noise, seeds = self._noise, self.config.seed
+        else:  # a different draw for every frame of the episode
+            seeds = [self.config.seed + 1 + self.frames_generated + k for k in range(todo.size)]
+            noise = torch.cat([self.sampler.initial_noise(fit, x) for x in seeds])
         images, self._previous = self.sampler.sample(
-            cond_t, self._noise, seed=self.config.seed, blend=self.config.blend,
+            cond_t, noise, seed=seeds, blend=self.config.blend,
             blend_until=self.config.blend_until, previous=self._previous)
         gen = np.moveaxis(images.cpu().numpy(), 1, -1)
         gen = fit.from_model(np.clip(gen * 255.0 + 0.5, 0, 255).astype(np.uint8))
