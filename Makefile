@@ -7,7 +7,8 @@ OUT ?= outputs/$(DATASET_NAME)
 WORKERS ?=
 ARGS ?=
 
-.PHONY: setup adapt sample test bench push fidelity calibrate compare eval-policy compare-policies lint clean
+.PHONY: setup adapt sample test bench push fidelity calibrate compare eval-policy compare-policies tiny-sd \
+  train-controlnet lint clean
 
 setup:  ## system packages (as root, when missing), .venv/, project + RISE-2 plugin editable
 	@bash scripts/setup.sh
@@ -27,9 +28,15 @@ sample:  ## write the embedded sample (+ ground_truth/, calibration session, pla
 	$(PY) -m calibrate.sample_session $(SAMPLE_OUT)
 	$(PY) -m sample.play --out $(SAMPLE_OUT)/play $(filter --short,$(ARGS))
 
+# The learned refiner: make adapt CONTROLNET=<controlnet folder> BASE=<SD 1.5 folder> (else dataset.yaml decides).
+BASE ?=
+CONTROLNET ?=
+REFINE_ARGS = $(if $(CONTROLNET),--visual-set refine=controlnet --visual-set controlnet.controlnet=$(CONTROLNET) \
+  --visual-set controlnet.base_model=$(BASE))
+
 adapt: $(if $(filter $(SAMPLE_DIR),$(DATASET)),$(SAMPLE_DIR)/dataset.yaml)  ## convert DATASET (default: the sample) into OUT
 	$(PY) -m pipeline adapt $(DATASET) $(OUT) --overwrite $(if $(WORKERS),--workers $(WORKERS)) \
-	  $(if $(CALIBRATION),--calibration $(CALIBRATION)) $(ARGS)
+	  $(if $(CALIBRATION),--calibration $(CALIBRATION)) $(REFINE_ARGS) $(ARGS)
 
 test:  ## the test suite
 	$(PY) -m pytest $(ARGS)
@@ -55,6 +62,17 @@ eval-policy:  ## make eval-policy CKPT=<.../pretrained_model> DATASET=<converted
 
 compare-policies:  ## RISE-2 vs LeRobot's diffusion on the converted sample, same step budget (CPU, ~15 min)
 	DATASET=$(if $(filter $(SAMPLE_DIR),$(DATASET)),outputs/sample,$(DATASET)) bash policies/rise2/scripts/compare_with_diffusion.sh $(ARGS)
+
+PLAY ?= $(SAMPLE_DIR)/play
+CN_OUT = $(if $(filter command line,$(origin OUT)),$(OUT),outputs/controlnet)
+
+tiny-sd:  ## a tiny RANDOM Stable-Diffusion-shaped base model for CPU demos -> outputs/tiny-sd
+	$(PY) -m controlnet tiny-base outputs/tiny-sd
+
+train-controlnet: $(if $(filter $(SAMPLE_DIR)/play,$(PLAY)),$(SAMPLE_DIR)/dataset.yaml)  ## make train-controlnet PLAY=<play dataset(s)> BASE=<SD 1.5 folder> OUT=<folder>
+	@test -n "$(BASE)" || { echo "BASE=<local Stable Diffusion 1.5 folder> is required (make tiny-sd writes a" \
+	  "tiny random one for CPU demos: BASE=outputs/tiny-sd)"; exit 2; }
+	$(PY) -m controlnet train $(PLAY) --base $(BASE) --out $(CN_OUT) $(ARGS)
 
 lint:
 	.venv/bin/ruff check .

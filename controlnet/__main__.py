@@ -35,9 +35,21 @@ def main(argv: list[str] | None = None) -> int:
     tiny = sub.add_parser("tiny-base", help="write a tiny random SD-shaped base model (CPU demos, tests)")
     tiny.add_argument("out")
     tiny.add_argument("--seed", type=int, default=0)
+    b = sub.add_parser("bench", help="time and memory per refined frame (random weights, real architecture)")
+    b.add_argument("--full-size", action="store_true", help="SD 1.5's architecture (else the tiny test models)")
+    b.add_argument("--short-side", type=int, default=512)
+    b.add_argument("--steps", type=int, default=2, help="denoising steps timed (extrapolated to 50)")
+    b.add_argument("--batch", type=int, default=1)
+    b.add_argument("--device", default="auto")
+    b.add_argument("--dtype", default="auto")
+    b.add_argument("--out", default="outputs/bench_refine.json")
     parser.add_argument("--debug", action="store_true", help="tracebacks for input errors")
     args = parser.parse_args(argv)
     try:
+        if args.command == "bench":
+            from controlnet.bench import main as bench_main
+
+            return bench_main(args)
         if args.command == "tiny-base":
             from render.diffusion import tiny_models
 

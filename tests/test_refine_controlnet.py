@@ -299,3 +299,45 @@ def test_train_cli_reports_missing_base(tmp_path: Path, capsys: pytest.CaptureFi
     rc = main(["train", str(tmp_path), "--base", str(tmp_path / "no_sd"), "--out", str(tmp_path / "o")])
     assert rc == 2
     assert str(tmp_path / "no_sd") in capsys.readouterr().err
+
+
+def test_visual_chain_refines_only_kept_frames(tiny_weights: dict[str, Path]) -> None:
+    """Through stages.visual: kept frames get the generated robot, dropped ones the classical harmoniser,
+    and outside the visible robot every pixel equals the classical chain's (same inpainting, same z-test)."""
+    from test_visual_chain import FX, N, Renders, SyntheticEpisode
+
+    from stages.visual import VisualConfig, adapt_visual
+
+    ep = SyntheticEpisode()
+    keep = np.zeros(N, bool)
+    keep[::3] = True
+    cn = {k: str(v) for k, v in (("base_model", tiny_weights["base"]), ("controlnet", tiny_weights["controlnet"]))}
+    cfg = VisualConfig.from_dict({"refine": "controlnet", "controlnet": {**cn, "steps": 2, "batch_size": 4}})
+    out = adapt_visual(ep.rgb, ep.depth, Renders(ep), FX, None, cfg, frame_keep=keep)
+    classical = adapt_visual(ep.rgb, ep.depth, Renders(ep), FX, None, VisualConfig.from_dict({"refine": "harmonise"}))
+    np.testing.assert_array_equal(out.robot_mask, classical.robot_mask)
+    np.testing.assert_array_equal(out.depth_mm, classical.depth_mm)
+    for t in range(N):
+        vis = out.robot_mask[t]
+        assert vis.any()
+        np.testing.assert_array_equal(out.rgb[t][~vis], classical.rgb[t][~vis])
+        differs = np.abs(out.rgb[t].astype(int) - classical.rgb[t].astype(int)).sum(-1) > 0
+        if keep[t]:
+            assert differs[vis].mean() > 0.5, t
+        else:
+            assert not differs.any(), t
+
+
+def test_rejected_episodes_are_not_adapted() -> None:
+    """The visual stage reads the filter verdict: a rejected episode costs no rendering at all."""
+    from types import SimpleNamespace
+
+    from pipeline.registry import adapt_visual_stage, default_pipeline
+    from schemas.episode import FilterVerdict
+
+    spec = default_pipeline("adapt")
+    assert spec.stage("visual").inputs == ("ingest", "filter")
+    ingested = SimpleNamespace(rgb=np.zeros((5, 8, 12, 3), np.uint8))
+    verdict = FilterVerdict(keep=False, reasons=["too short"], frame_keep=np.ones(5, bool))
+    out = adapt_visual_stage(None, None, ingested, verdict)  # type: ignore[arg-type]
+    assert out.rgb.shape == (0, 8, 12, 3) and out.robot_mask.shape == (0, 8, 12)
