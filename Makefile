@@ -8,7 +8,7 @@ WORKERS ?=
 ARGS ?=
 
 .PHONY: setup adapt sample test bench push fidelity calibrate compare eval-policy compare-policies tiny-sd \
-  train-controlnet lint clean
+  train-controlnet bench-refine lint clean
 
 setup:  ## system packages (as root, when missing), .venv/, project + RISE-2 plugin editable
 	@bash scripts/setup.sh
@@ -65,6 +65,9 @@ compare-policies:  ## RISE-2 vs LeRobot's diffusion on the converted sample, sam
 
 PLAY ?= $(SAMPLE_DIR)/play
 CN_OUT = $(if $(filter command line,$(origin OUT)),$(OUT),outputs/controlnet)
+
+bench-refine:  ## diffusion refiner time/memory per frame (tiny models; ARGS=--full-size for SD 1.5's architecture)
+	$(PY) -m controlnet bench $(ARGS)
 
 tiny-sd:  ## a tiny RANDOM Stable-Diffusion-shaped base model for CPU demos -> outputs/tiny-sd
 	$(PY) -m controlnet tiny-base outputs/tiny-sd
