@@ -7,6 +7,7 @@ diffusers' layout and loaded back the way real SD 1.5 weights would be.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -341,3 +342,45 @@ def test_rejected_episodes_are_not_adapted() -> None:
     verdict = FilterVerdict(keep=False, reasons=["too short"], frame_keep=np.ones(5, bool))
     out = adapt_visual_stage(None, None, ingested, verdict)  # type: ignore[arg-type]
     assert out.rgb.shape == (0, 8, 12, 3) and out.robot_mask.shape == (0, 8, 12)
+
+
+@pytest.mark.slow
+def test_pipeline_adapt_with_controlnet_on_the_short_sample(
+    short_sample: dict[str, Path], tiny_weights: dict[str, Path], tmp_path: Path
+) -> None:
+    """``pipeline adapt`` with ``refine=controlnet``: the generated robot replaces the classical one inside the
+    true robot silhouette, the rest of the frame is the classical conversion's (up to video coding), a
+    rerun is cached, and replaced weights invalidate the visual stage."""
+    from fidelity.evaluate import open_converted
+    from pipeline.cli import main as pipeline_main
+
+    out = tmp_path / "cn"
+    args = ["adapt", str(short_sample["recorded"]), str(out), "--workers", "0", "--no-qa", "--quiet", "--overwrite",
+            "--visual-set", "refine=controlnet", "--visual-set", f"controlnet.base_model={tiny_weights['base']}",
+            "--visual-set", f"controlnet.controlnet={tiny_weights['controlnet']}",
+            "--visual-set", "controlnet.steps=2", "--visual-set", "controlnet.short_side=96",
+            "--visual-set", "controlnet.batch_size=8"]
+    assert pipeline_main(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["stages"]["visual"]["computed"] == 2
+    _, cn_eps, _ = open_converted(out)
+    _, classic_eps, _ = open_converted(short_sample["adapted"])
+    gt_dir = short_sample["recorded"] / "ground_truth"
+    for k, (a, b) in enumerate(zip(cn_eps, classic_eps, strict=True)):
+        robot = np.load(gt_dir / f"episode_{k}.npz")["robot_mask"]
+        inside, outside = [], []
+        for (i, fa, _), (_, fb, _) in zip(a.frames(), b.frames(), strict=True):
+            core = robot[i]
+            ring = ~core
+            diff = np.abs(fa.astype(int) - fb.astype(int)).mean(-1)
+            inside.append(diff[core].mean())
+            outside.append(diff[ring].mean())
+        assert np.mean(inside) > 20.0, (k, np.mean(inside))  # random tiny models: far from the plain render
+        assert np.mean(outside) < 3.0, (k, np.mean(outside))  # the rest is the classical conversion's
+    # a rerun finds the visual stage cached; new weights (mtime) recompute it
+    assert pipeline_main(args) == 0
+    assert json.loads((out / "report.json").read_text())["stages"]["visual"]["cached"] == 2
+    weights = tiny_weights["controlnet"] / "diffusion_pytorch_model.safetensors"
+    os.utime(weights, ns=(weights.stat().st_atime_ns, weights.stat().st_mtime_ns + 1_000_000_000))
+    assert pipeline_main(args) == 0
+    assert json.loads((out / "report.json").read_text())["stages"]["visual"]["computed"] == 2
