@@ -40,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--short-side", type=int, default=512)
     b.add_argument("--steps", type=int, default=2, help="denoising steps timed (extrapolated to 50)")
     b.add_argument("--batch", type=int, default=1)
+    b.add_argument("--train", action="store_true", help="also time a training step (forward + backward + AdamW)")
     b.add_argument("--device", default="auto")
     b.add_argument("--dtype", default="auto")
     b.add_argument("--out", default="outputs/bench_refine.json")

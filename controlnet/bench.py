@@ -4,7 +4,9 @@
 models from configs with random weights (compute and memory do not depend on the weights' values),
 runs the real :class:`render.diffusion.ControlNetSampler` on 640x360 frames and reports seconds per
 denoising step (classifier-free guidance included), the VAE decode, the extrapolation to the paper's
-50 steps, and peak memory. ``--full-size`` is SD 1.5's architecture (UNet 860 M parameters, its
+50 steps, and peak memory; with ``--train``, also seconds per training sample (forward + backward
+through the frozen UNet + AdamW step of the ControlNet, at the same grid). ``--full-size`` is SD
+1.5's architecture (UNet 860 M parameters, its
 ControlNet, the 8x VAE, CLIP ViT-L text encoder); without it, the tiny test models.
 """
 
@@ -50,7 +52,7 @@ def peak_rss_mb() -> float:
 
 
 def bench(full_size: bool = False, short_side: int = 512, steps: int = 2, batch: int = 1, device: str = "auto",
-          dtype: str = "auto", height: int = 360, width: int = 640) -> dict[str, Any]:
+          dtype: str = "auto", height: int = 360, width: int = 640, train: bool = False) -> dict[str, Any]:
     """Measure the sampler on ``batch`` frames of ``height`` x ``width``; returns the numbers (see module doc)."""
     dev = dm.pick_device(device)
     dt = dm.pick_dtype(dtype, dev)
@@ -95,15 +97,40 @@ def bench(full_size: bool = False, short_side: int = 512, steps: int = 2, batch:
         "seconds_per_step_per_frame": round(step_s / batch, 4),
         "decode_seconds_per_frame": round(decode_s / batch, 4),
         "seconds_per_frame_at_50_steps": round((50 * step_s + decode_s) / batch, 3),
-        "peak_rss_mb": round(peak_rss_mb(), 1),
     }
+    if train:
+        out.update(_bench_train(models, fit, batch, dev))
+    out["peak_rss_mb"] = round(peak_rss_mb(), 1)
     if dev.type == "cuda":
         out["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated(dev) / 2**20, 1)
     return out
 
 
+def _bench_train(models: dm.DiffusionModels, fit: dm.FrameFit, batch: int, dev: torch.device) -> dict[str, Any]:
+    """Seconds per training sample: fp32 ControlNet (bf16 autocast on CUDA), frozen base, AdamW; 1 warm-up step."""
+    models.to(dev, torch.float32)
+    dm.freeze_base(models)
+    models.controlnet.train()
+    opt = torch.optim.AdamW(models.controlnet.parameters(), lr=1e-5)
+    text = dm.encode_prompt(models, [dm.PAPER_PROMPT], dev).expand(batch, -1, -1)
+    target = torch.rand(batch, 3, fit.padded_height, fit.padded_width, device=dev)
+    cond = torch.rand(batch, 4, fit.padded_height, fit.padded_width, device=dev)
+    times = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=dev.type == "cuda"):
+            loss = dm.training_loss(models, target, cond, text)
+        loss.backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    return {"train_batch": batch, "train_seconds_per_sample": round(times[-1] / batch, 3)}
+
+
 def main(args: Any) -> int:
-    result = bench(args.full_size, args.short_side, args.steps, args.batch, args.device, args.dtype)
+    result = bench(args.full_size, args.short_side, args.steps, args.batch, args.device, args.dtype, train=args.train)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")

@@ -86,6 +86,7 @@ class DiffusionModels:
 
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
+        _quiet_loading()
         self.unet.save_pretrained(path / "unet")
         self.vae.save_pretrained(path / "vae")
         self.text_encoder.save_pretrained(path / "text_encoder")
@@ -101,6 +102,15 @@ class DiffusionModels:
         return path
 
 
+def _quiet_loading() -> None:
+    """No per-file progress bars in the pipeline's log (they are noise in a multi-episode run)."""
+    import diffusers.utils.logging as diffusers_logging
+    import transformers.utils.logging as transformers_logging
+
+    diffusers_logging.disable_progress_bar()
+    transformers_logging.disable_progress_bar()
+
+
 def _require_dir(path: Path, what: str) -> None:
     if not path.is_dir():
         raise InputError(f"{what} not found (a local folder in diffusers' layout is needed; nothing is "
@@ -114,6 +124,7 @@ def load_base(path: str | Path) -> DiffusionModels:
 
     root = Path(path).expanduser()
     _require_dir(root, "base model folder")
+    _quiet_loading()
     for part in BASE_PARTS:
         _require_dir(root / part, f"base model part {part!r}")
     try:
@@ -134,6 +145,7 @@ def load_controlnet(path: str | Path) -> Any:
 
     root = Path(path).expanduser()
     _require_dir(root, "ControlNet folder")
+    _quiet_loading()
     if not (root / "config.json").is_file():
         raise InputError("not a diffusers ControlNet folder: config.json missing", file=root)
     try:
