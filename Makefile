@@ -41,8 +41,11 @@ adapt: $(if $(filter $(SAMPLE_DIR),$(DATASET)),$(SAMPLE_DIR)/dataset.yaml)  ## c
 test:  ## the test suite
 	$(PY) -m pytest $(ARGS)
 
-bench: $(SAMPLE_DIR)/dataset.yaml  ## throughput, floor and memory on the sample -> outputs/bench.json
+bench: $(SAMPLE_DIR)/dataset.yaml  ## pipeline throughput/floor/memory -> outputs/bench.json; RISE-2 speed/memory on OUT -> outputs/bench_rise2.json
 	$(PY) -m pipeline bench $(DATASET) $(ARGS)
+	@test -f $(OUT)/meta/info.json || { echo "bench: no converted dataset at $(OUT) for the RISE-2 benchmark; converting it (make adapt)"; \
+	  $(MAKE) --no-print-directory adapt ARGS=; }
+	$(PY) -m lerobot_policy_rise2.bench --dataset-root $(OUT) --json outputs/bench_rise2.json $(RISE2_ARGS)
 
 push:  ## upload a converted dataset: make push DATASET_DIR=outputs/sample REPO=user/name
 	$(PY) -m pipeline push $(DATASET_DIR) $(REPO) $(ARGS)
