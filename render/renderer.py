@@ -64,6 +64,27 @@ class _Part:
     color: np.ndarray  # (3,) or (T, 3) float32 in [0, 1]
 
 
+@dataclass(frozen=True)
+class _PackedHulls:
+    """Every part's convex hull in flat arrays (part k's rows are ``start[k]:start[k + 1]``), so
+    that a frame culls all parts with a few whole-array operations."""
+
+    points: np.ndarray  # (P, 3) float64, each in its part's frame
+    point_start: np.ndarray  # (n_parts + 1,) int64
+    planes: np.ndarray  # (F, 4) outward n, d
+    plane_start: np.ndarray  # (n_parts + 1,) int64
+
+    @classmethod
+    def of(cls, parts: Sequence[_Part]) -> _PackedHulls:
+        def starts(sizes: list[int]) -> np.ndarray:
+            return np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+
+        return cls(points=np.concatenate([p.hull_points for p in parts]),
+                   point_start=starts([len(p.hull_points) for p in parts]),
+                   planes=np.concatenate([p.hull_planes for p in parts]),
+                   plane_start=starts([len(p.hull_planes) for p in parts]))
+
+
 def _as_color(color_rgb: Sequence[float] | np.ndarray, n_triangles: int) -> np.ndarray:
     """(3,) or (T, 3) float32 in [0, 1]; integer arrays are read as 0..255."""
     c = np.asarray(color_rgb)
@@ -209,6 +230,7 @@ class Renderer:
         pad_y = 4.0 * (ny.max() - ny.min()) / self.height
         self._nbox_lo = np.array([nx.min() - pad_x, ny.min() - pad_y])
         self._nbox_hi = np.array([nx.max() + pad_x, ny.max() + pad_y])
+        self._packed: _PackedHulls | None = None  # every part's hull in flat arrays, built on first render
 
     # ------------------------------------------------------------------ building
 
@@ -228,6 +250,7 @@ class Renderer:
         # Open3D scenes do not pickle; ship the triangles and rebuild them (for process pools).
         state = self.__dict__.copy()
         state["_parts"] = [{**p.__dict__, "scene": None} for p in self._parts]
+        state["_packed"] = None
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -267,6 +290,7 @@ class Renderer:
         self._parts.append(_Part(name=name, vertices=v32, triangles=t32, scene=scene, hull_points=pts,
                                  hull_edges=edges, hull_planes=planes, face_normals=fn.astype(np.float32),
                                  corner_normals=corner, color=color))
+        self._packed = None
         return self.first_part_id + len(self._parts) - 1
 
     def add_urdf(self, urdf_path: str | Path, max_triangles: int = DEFAULT_MAX_TRIANGLES,
@@ -325,12 +349,15 @@ class Renderer:
         else:
             uv = poly * np.array([self._K[0, 0], self._K[1, 1]]) + np.array([self._K[0, 2], self._K[1, 2]])
         (umin, vmin), (umax, vmax) = uv.min(axis=0).tolist(), uv.max(axis=0).tolist()
-        u0 = max(math.floor(umin) - 1, 0)
         v0 = max(math.floor(vmin) - 1, 0)
-        u1 = min(math.ceil(umax) + 2, self.width)
         v1 = min(math.ceil(vmax) + 2, self.height)
-        if u0 >= u1 or v0 >= v1:
+        if max(math.floor(umin) - 1, 0) >= min(math.ceil(umax) + 2, self.width) or v0 >= v1:
             return None
+        return self._fill_outline(uv, v0, v1), z_near
+
+    def _fill_outline(self, uv: np.ndarray, v0: int, v1: int) -> np.ndarray:
+        """Flat pixel indices inside the convex polygon ``uv`` (pixels, float) grown by about a pixel,
+        the polygon lying within image rows ``v0:v1``."""
         # Full-width rows so that the mask's flat indices are image indices up to a row offset.
         mask = np.zeros((v1 - v0, self.width), np.uint8)
         shift = 4
@@ -339,7 +366,76 @@ class Renderer:
         # Grow by about a pixel with a thick outline (10x cheaper than cv2.dilate): fillPoly tests
         # pixel centres, and a ray may still graze the part in an edge pixel.
         cv2.polylines(mask, [pts], True, 1, thickness=3, lineType=cv2.LINE_8, shift=shift)
-        return np.flatnonzero(mask.view(bool)) + v0 * self.width, z_near  # bool: numpy's fast nonzero path
+        return np.flatnonzero(mask.view(bool)) + v0 * self.width  # bool: numpy's fast nonzero path
+
+    def _jobs(self, part_poses_camera: Mapping[int, np.ndarray]) -> list[tuple[float, int, np.ndarray, np.ndarray,
+                                                                                 np.ndarray]]:
+        """``(z_near, part index, R, t, candidate pixels)`` of every part that may be seen, near to far.
+
+        The same culling as :meth:`_candidate_pixels`, but the hulls of all parts are transformed,
+        depth-tested and projected in a few whole-array operations (a robot has ~40 parts, and
+        doing this part by part cost more than half of a shade-free render in small numpy calls).
+        Parts that need care (behind or crossing the near plane, the camera inside the hull, huge
+        projections) and distorted cameras take the per-part path.
+        """
+        ks = []
+        for part_id in part_poses_camera:
+            k = int(part_id) - self.first_part_id
+            if not 0 <= k < len(self._parts):
+                raise KeyError(f"unknown part id {part_id} (this renderer has {self.part_names})")
+            ks.append(k)
+        if not ks:
+            return []
+        Ts = np.array([np.asarray(T, dtype=np.float64) for T in part_poses_camera.values()])
+        Rs, ts = Ts[:, :3, :3], Ts[:, :3, 3]
+        jobs = []
+        if self._distorted:
+            for j, k in enumerate(ks):
+                cand = self._candidate_pixels(self._parts[k], Rs[j], ts[j])
+                if cand is not None:
+                    jobs.append((cand[1], k, Rs[j], ts[j], cand[0]))
+            jobs.sort(key=lambda job: job[0])
+            return jobs
+        if self._packed is None:
+            self._packed = _PackedHulls.of(self._parts)
+        hulls = self._packed
+        ks_arr = np.asarray(ks)
+        pt_owner, pt_idx, pt_seg = _ranges(hulls.point_start, ks_arr)
+        P = np.einsum("nij,nj->ni", Rs[pt_owner], hulls.points[pt_idx]) + ts[pt_owner]
+        z = P[:, 2]
+        z_min = np.minimum.reduceat(z, pt_seg)
+        # the camera inside a hull: every outward plane has the camera centre (in the part frame) behind it
+        o_part = -np.einsum("nji,nj->ni", Rs, ts)
+        pl_owner, pl_idx, pl_seg = _ranges(hulls.plane_start, ks_arr)
+        planes = hulls.planes[pl_idx]
+        inside = np.logical_and.reduceat(
+            np.einsum("fi,fi->f", planes[:, :3], o_part[pl_owner]) + planes[:, 3] <= 1e-9, pl_seg)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            n = (P[:, :2] / P[:, 2:3]).astype(np.float32)
+        far = np.maximum.reduceat(np.abs(n).max(axis=1), pt_seg) > 1e4
+        uv = n.astype(np.float64) * [self._K[0, 0], self._K[1, 1]] + [self._K[0, 2], self._K[1, 2]]
+        # hull vertices include each point set's extremes, so the boxes of all points are the polygons' boxes
+        u0 = np.maximum(np.floor(np.minimum.reduceat(uv[:, 0], pt_seg)) - 1, 0)
+        v0 = np.maximum(np.floor(np.minimum.reduceat(uv[:, 1], pt_seg)) - 1, 0)
+        u1 = np.minimum(np.ceil(np.maximum.reduceat(uv[:, 0], pt_seg)) + 2, self.width)
+        v1 = np.minimum(np.ceil(np.maximum.reduceat(uv[:, 1], pt_seg)) + 2, self.height)
+        special = (z_min <= NEAR_M) | inside | far
+        seen = (u0 < u1) & (v0 < v1)
+        ends = np.append(pt_seg[1:], len(P))
+        for j, k in enumerate(ks):
+            R, t = Rs[j], ts[j]
+            if special[j]:
+                cand = self._candidate_pixels(self._parts[k], R, t)
+                if cand is not None:
+                    jobs.append((cand[1], k, R, t, cand[0]))
+                continue
+            if not seen[j]:
+                continue
+            poly = cv2.convexHull(n[pt_seg[j]:ends[j]]).reshape(-1, 2).astype(np.float64)
+            poly_uv = poly * np.array([self._K[0, 0], self._K[1, 1]]) + np.array([self._K[0, 2], self._K[1, 2]])
+            jobs.append((float(z_min[j]), k, R, t, self._fill_outline(poly_uv, int(v0[j]), int(v1[j]))))
+        jobs.sort(key=lambda job: job[0])  # near to far, so the occlusion skip in render() prunes the most
+        return jobs
 
     def render(self, part_poses_camera: Mapping[int, np.ndarray], *, shade: bool = True) -> RenderResult:
         """Render the parts in ``part_poses_camera`` (part id -> T_camera_part 4x4); others are hidden.
@@ -351,36 +447,30 @@ class Renderer:
         n_pix = H * W
         depth = np.full(n_pix, np.inf, np.float32)
         pid = np.full(n_pix, -1, np.int32)
-        jobs = []
-        for part_id, T in part_poses_camera.items():
-            k = int(part_id) - self.first_part_id
-            if not 0 <= k < len(self._parts):
-                raise KeyError(f"unknown part id {part_id} (this renderer has {self.part_names})")
-            T = np.asarray(T, dtype=np.float64)
-            R, t = T[:3, :3], T[:3, 3]
-            cand = self._candidate_pixels(self._parts[k], R, t)
-            if cand is not None:
-                jobs.append((cand[1], k, R, t, cand[0]))
-        jobs.sort(key=lambda j: j[0])  # near to far, so the occlusion skip below prunes the most
         written = []
-        for z_near, k, R, t, pix in jobs:
-            pix = pix[depth[pix] > z_near]  # already covered by something nearer than this part can be
+        for z_near, k, R, t, pix in self._jobs(part_poses_camera):
+            behind = np.take(depth, pix)
+            front = behind > z_near  # not already covered by something nearer than this part can be
+            if not front.all():
+                pix, behind = pix[front], behind[front]
             if pix.size == 0:
                 continue
             rays = np.empty((pix.size, 6), np.float32)
             rays[:, :3] = -(R.T @ t)
-            rays[:, 3:] = self._dirs[pix] @ R.astype(np.float32)  # row-vector form of R^T d
+            # row-vector form of R^T d; np.take + matmul(out=) is ~5x faster than dirs[pix] @ R here
+            np.matmul(np.take(self._dirs, pix, axis=0), R.astype(np.float32), out=rays[:, 3:])
             hit = self._parts[k].scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.n_threads)
             t_hit = hit["t_hit"].numpy()  # parametric along d whose z is 1 in camera frame -> z-depth
-            closer = t_hit < depth[pix]
+            closer = t_hit < behind
             if not closer.any():
                 continue
             idx = pix[closer]
             depth[idx] = t_hit[closer]
             pid[idx] = k + self.first_part_id
-            if shade:
-                written.append((k, R, idx, hit["primitive_ids"].numpy()[closer], hit["primitive_uvs"].numpy()[closer],
-                                rays[closer, 3:]))
+            if shade:  # np.compress: the fast way to pick rows of 2-D arrays by a mask
+                written.append((k, R, idx, hit["primitive_ids"].numpy()[closer],
+                                np.compress(closer, hit["primitive_uvs"].numpy(), axis=0),
+                                np.compress(closer, rays[:, 3:], axis=0)))
         normal = np.zeros((n_pix, 3), np.float32)
         rgb = np.zeros((n_pix, 3), np.uint8)
         if written:
@@ -401,7 +491,8 @@ class Renderer:
             if not own.all():
                 if not own.any():
                     continue
-                idx, prim, uv, d_part = idx[own], prim[own], uv[own], d_part[own]
+                idx, prim = idx[own], prim[own]
+                uv, d_part = np.compress(own, uv, axis=0), np.compress(own, d_part, axis=0)
             part = self._parts[k]
             fn = np.take(part.face_normals, prim, axis=0)
             if part.corner_normals is not None:
@@ -415,7 +506,7 @@ class Renderer:
             flip = np.einsum("ij,ij->i", fn, d_part) > 0
             n = n @ R.T.astype(np.float32)
             if flip.any():
-                n[flip] *= -1.0
+                np.negative(n, out=n, where=flip[:, None])
             all_idx.append(idx)
             all_n.append(n)
             all_c.append(np.take(part.color, prim, axis=0) if part.color.ndim == 2
@@ -447,8 +538,24 @@ class Renderer:
             c *= 255.0
             c += 0.5
             out_rgb[:, ch] = np.clip(c, 0, 255)  # assignment truncates like astype(uint8)
-        normal[idx] = out_n
-        rgb[idx] = out_rgb
+        # whole-row scatter through a one-element (void) view: twice as fast as rows of 3
+        _rows(normal)[idx] = _rows(out_n)
+        _rows(rgb)[idx] = _rows(out_rgb)
+
+
+def _rows(a: np.ndarray) -> np.ndarray:
+    """A C-contiguous (N, C) array as (N,) opaque items of one row each (for fast row gathers/scatters)."""
+    return a.view(np.dtype((np.void, a.shape[1] * a.itemsize))).reshape(-1)
+
+
+def _ranges(start: np.ndarray, ks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Concatenated index ranges ``start[k]:start[k+1]`` for the ``ks``: (owner j of each index, the
+    indices, where each j's run begins). Every range must be non-empty (``reduceat`` needs it)."""
+    counts = start[ks + 1] - start[ks]
+    seg = np.zeros(len(ks), np.int64)
+    np.cumsum(counts[:-1], out=seg[1:])
+    owner = np.repeat(np.arange(len(ks)), counts)
+    return owner, np.arange(int(counts.sum())) + np.repeat(start[ks] - seg, counts), seg
 
 
 def _unit(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
