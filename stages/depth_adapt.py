@@ -126,6 +126,11 @@ class TemporalDepthFilter:
         cv2.accumulateWeighted(d, self._mean, self.alpha, agree.view(np.uint8))
         cv2.copyTo(d, restart.view(np.uint8), self._mean)
 
+    def mean_m_crop(self, box: tuple[slice, slice]) -> np.ndarray:
+        """A view of the current float32 averages (mm, 0 where nothing was seen) in ``box``: rounding
+        it gives :attr:`mean_mm` there without converting the whole image."""
+        return self._mean[box]
+
     @property
     def mean_mm(self) -> np.ndarray:
         """The current averages as uint16 mm (0 where nothing was seen)."""

@@ -35,7 +35,7 @@ from typing import Literal, Protocol
 import cv2
 import numpy as np
 
-from stages.masks import dilate
+from stages.masks import bbox, dilate
 
 
 class FillSource(IntEnum):
@@ -91,7 +91,10 @@ def visible_for_learning(mask: np.ndarray, margin_px: int) -> np.ndarray:
 
 
 def copy_where(dst: np.ndarray, src: np.ndarray, where: np.ndarray) -> None:
-    """``dst[where] = src[where]`` in place for (H, W[, C]) images (cv2.copyTo: ~100x faster than numpy here)."""
+    """``dst[where] = src[where]`` in place for (H, W[, C]) images (cv2.copyTo: ~100x faster than numpy here).
+
+    Row-strided views (crops of a contiguous image) work for all three: cv2 writes through ``dst``.
+    """
     cv2.copyTo(src, where.view(np.uint8), dst)
 
 
@@ -144,13 +147,18 @@ class TemporalInpainter:
 
             self._depth_avg = TemporalDepthFilter(height, width, self.config.average_depth_frames)
 
-    def _candidates(self) -> list[tuple[FillSource, np.ndarray, np.ndarray, np.ndarray]]:
-        out = [(FillSource.PAST, self._past_rgb, self._past_depth, self._past_seen)]
+    def _candidates(self, box: tuple[slice, slice]) -> list[tuple[FillSource, np.ndarray, np.ndarray, np.ndarray]]:
+        """(source, colour, depth, known) of each fill source, in the order tried, cropped to ``box``."""
+        if self._depth_avg is not None:  # rounded here, on the crop only (not the whole average each frame)
+            past_depth = np.round(self._depth_avg.mean_m_crop(box)).astype(np.uint16)
+        else:
+            past_depth = self._past_depth[box]
+        out = [(FillSource.PAST, self._past_rgb[box], past_depth, self._past_seen[box])]
         if self._first is not None:
-            out.append((FillSource.FUTURE, self._first.rgb, self._first.depth_mm, self._first.seen))
+            out.append((FillSource.FUTURE, self._first.rgb[box], self._first.depth_mm[box], self._first.seen[box]))
         if self._ref_rgb is not None:
-            out.append((FillSource.REFERENCE, self._ref_rgb, self._ref_depth, self._ref_valid))
-        out.append((FillSource.SPATIAL, self._spatial_rgb, self._no_depth, self._spatial_done))
+            out.append((FillSource.REFERENCE, self._ref_rgb[box], self._ref_depth[box], self._ref_valid[box]))
+        out.append((FillSource.SPATIAL, self._spatial_rgb[box], self._no_depth[box], self._spatial_done[box]))
         return out
 
     def __call__(self, rgb: np.ndarray, depth_mm: np.ndarray, mask: np.ndarray) -> InpaintResult:
@@ -163,7 +171,6 @@ class TemporalInpainter:
         copy_where(self._past_rgb, rgb, visible)
         if self._depth_avg is not None:
             self._depth_avg.update(depth_mm, visible)
-            self._past_depth = self._depth_avg.mean_mm
         else:
             copy_where(self._past_depth, depth_mm, visible)
         self._past_seen |= visible
@@ -171,34 +178,40 @@ class TemporalInpainter:
         out_rgb = rgb.copy()
         out_depth = depth_mm.copy()
         source = np.zeros(mask.shape, dtype=np.uint8)
-        if not mask.any():
+        box = bbox(mask)
+        if box is None:
             return InpaintResult(out_rgb, out_depth, source)
-        # Whole-image masked copies (cv2) beat gathering the masked pixels (numpy fancy indexing).
-        cur = depth_mm.astype(np.float32)
-        lower = cur * (1.0 - cfg.depth_tol_frac) - cfg.depth_tol_mm  # candidate must be behind this
-        cur_unknown = depth_mm == 0
-        todo = mask.copy()
-        for src, c_rgb, c_depth, c_seen in self._candidates():
+        # Only masked pixels change: the candidate tests run on the mask's bounding box (views into
+        # the outputs), not on the whole frame. Whole-image masked copies (cv2) beat gathering the
+        # masked pixels (numpy fancy indexing).
+        d_box = depth_mm[box]
+        lower = d_box.astype(np.float32) * (1.0 - cfg.depth_tol_frac) - cfg.depth_tol_mm  # candidate must be behind
+        cur_unknown = d_box == 0
+        todo = mask[box].copy()
+        rgb_box, depth_box, source_box = out_rgb[box], out_depth[box], source[box]
+        for src, c_rgb, c_depth, c_seen in self._candidates(box):
             ok = todo & c_seen & (cur_unknown | (c_depth == 0) | (c_depth >= lower))
             if not ok.any():
                 continue
-            copy_where(out_rgb, c_rgb, ok)
-            copy_where(out_depth, c_depth, ok)
-            source[ok] = src
+            copy_where(rgb_box, c_rgb, ok)
+            copy_where(depth_box, c_depth, ok)
+            source_box[ok] = src
             todo &= ~ok
             if not todo.any():
                 break
         if todo.any():
-            out_rgb = spatial_inpaint(out_rgb, todo, cfg.spatial, cfg.spatial_radius_px)
-            out_depth[todo] = 0
-            source[todo] = FillSource.SPATIAL
-            copy_where(self._spatial_rgb, out_rgb, todo)
-            self._spatial_done |= todo
+            holes = np.zeros(mask.shape, dtype=bool)
+            holes[box] = todo
+            out_rgb = spatial_inpaint(out_rgb, holes, cfg.spatial, cfg.spatial_radius_px)
+            depth_box[todo] = 0
+            source_box[todo] = FillSource.SPATIAL
+            copy_where(self._spatial_rgb, out_rgb, holes)
+            self._spatial_done |= holes
         # a spatially inpainted pixel may still get the reference *depth* (empty workspace behind it)
         if self._ref_rgb is None and self._ref_depth.any():
-            spatial = source == FillSource.SPATIAL
-            ref_ok = spatial & (self._ref_depth > 0) & (cur_unknown | (self._ref_depth >= lower))
-            copy_where(out_depth, self._ref_depth, ref_ok)
+            ref = self._ref_depth[box]
+            ref_ok = (source_box == FillSource.SPATIAL) & (ref > 0) & (cur_unknown | (ref >= lower))
+            copy_where(depth_box, ref, ref_ok)
         return InpaintResult(out_rgb, out_depth, source)
 
 

@@ -24,6 +24,7 @@ Everything here works on one frame at a time with O(H*W) state, so memory is fla
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Protocol
@@ -84,12 +85,31 @@ class PersonSegmenter(Protocol):
         ...
 
 
+@functools.lru_cache(maxsize=32)
+def ellipse_kernel(px: int) -> np.ndarray:
+    """The (2 px + 1)-wide elliptical structuring element (cached: the chain asks for the same few
+    sizes several times a frame). Read-only: shared between callers."""
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    kernel.flags.writeable = False
+    return kernel
+
+
+def _as_u8(mask: np.ndarray) -> np.ndarray:
+    """A 0/1 uint8 image of ``mask``: a view (no copy) of a contiguous bool array, else a converted copy."""
+    if mask.dtype == bool and mask.flags.c_contiguous:
+        return mask.view(np.uint8)
+    return mask.astype(np.uint8)
+
+
 def dilate(mask: np.ndarray, px: int) -> np.ndarray:
-    """Grow a boolean mask by ``px`` pixels with an elliptical (near-isotropic) structuring element."""
+    """Grow a boolean mask by ``px`` pixels with an elliptical (near-isotropic) structuring element.
+
+    Returns a new array. The bool <-> uint8 conversions are views (cv2 writes 0/1), saving two
+    full-image copies per call: the chain dilates several masks per frame.
+    """
     if px <= 0:
         return mask.astype(bool, copy=True)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
-    return cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
+    return cv2.dilate(_as_u8(mask), ellipse_kernel(px)).view(bool)
 
 
 def depth_tolerance_mm(z_mm: np.ndarray, tol_mm: float, tol_frac: float, tol_per_m2: float = 0.0) -> np.ndarray:
@@ -210,20 +230,26 @@ def visible_exoskeleton(
     The grown ring is compared with the nearest exoskeleton depth around it (a grey erosion of the
     render's depth), so the dilation never eats into an object in front either.
     """
-    if not exo_mask.any():
-        return np.zeros(exo_mask.shape, dtype=bool)
+    box = bbox(exo_mask, max(dilate_px, 0))
+    out = np.zeros(exo_mask.shape, dtype=bool)
+    if box is None:
+        return out
+    # Everything below runs on the silhouette's box grown by the dilation (the rest of the image
+    # stays False): the exoskeleton covers a small part of the frame. Outside the box the depth
+    # image below is 65535, so eroding the crop gives the same values as eroding the whole image.
+    m, z_m, d_mm = exo_mask[box], exo_depth_m[box], depth_mm[box]
     # uint16 mm, 65535 = no exoskeleton: erosion then takes the nearest exoskeleton surface around
-    exo_mm = np.full(exo_mask.shape, 65535, dtype=np.uint16)
-    np.copyto(exo_mm, (exo_depth_m * 1000.0).astype(np.uint16), where=exo_mask)
+    exo_mm = np.full(m.shape, 65535, dtype=np.uint16)
+    np.copyto(exo_mm, (z_m * 1000.0).astype(np.uint16), where=m)
     if dilate_px > 0:
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
-        exo_mm = cv2.erode(exo_mm, kernel)
+        exo_mm = cv2.erode(exo_mm, ellipse_kernel(dilate_px), borderType=cv2.BORDER_CONSTANT, borderValue=65535)
     grown = exo_mm < 65535
     # "clearly in front": nearer than the exoskeleton by the tolerance (integer mm, no float image)
     limit = exo_mm.astype(np.int32)
     limit -= depth_tolerance_mm(limit, tol_mm, tol_frac, tol_per_m2).astype(np.int32)
-    in_front = (depth_mm > 0) & (depth_mm < limit)
-    return grown & ~in_front
+    in_front = (d_mm > 0) & (d_mm < limit)
+    out[box] = grown & ~in_front
+    return out
 
 
 def static_background_depth(
@@ -365,7 +391,8 @@ class HumanMasker:
             # gate: a segmenter blob counts only if it touches the exoskeleton or the geometric hands
             connected |= components_touching(person & ~exo, dilate(exo | connected, 1))
         # temporal consistency: recently human and still in front of the background
-        self._age = np.where(connected, 0, np.minimum(self._age.astype(np.int16) + 1, 255)).astype(np.uint8)
+        cv2.add(self._age, 1, dst=self._age)  # saturates at 255 ("long ago")
+        self._age[connected] = 0
         hands = connected | (fg & (self._age <= cfg.persist_frames))
         hands = dilate(hands, cfg.human_dilate_px)
         if protected is not None:
