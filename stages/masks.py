@@ -144,7 +144,7 @@ def components_touching(candidates: np.ndarray, seeds: np.ndarray, min_px: int =
 
     Components smaller than ``min_px`` are dropped even when seeded (sensor speckle).
     """
-    cand = candidates.astype(np.uint8)
+    cand = _as_u8(candidates)
     hit_px = seeds & candidates
     if not hit_px.any():
         return np.zeros(candidates.shape, dtype=bool)
@@ -153,9 +153,14 @@ def components_touching(candidates: np.ndarray, seeds: np.ndarray, min_px: int =
     keep = np.zeros(n, dtype=bool)
     keep[labels[hit_px]] = True
     keep[0] = False  # label 0 is the background of the candidate image
+    out = keep[labels]
     if min_px > 0:
-        keep &= np.bincount(labels.reshape(-1), minlength=n) >= min_px
-    return keep[labels]
+        # areas of the seeded components only (a bincount of their pixels, not of the whole image)
+        small = keep & (np.bincount(labels[out], minlength=n) < min_px)
+        if small.any():
+            keep &= ~small
+            out = keep[labels]
+    return out
 
 
 def bbox(mask: np.ndarray, pad: int = 0) -> tuple[slice, slice] | None:
@@ -391,8 +396,9 @@ class HumanMasker:
             # gate: a segmenter blob counts only if it touches the exoskeleton or the geometric hands
             connected |= components_touching(person & ~exo, dilate(exo | connected, 1))
         # temporal consistency: recently human and still in front of the background
-        cv2.add(self._age, 1, dst=self._age)  # saturates at 255 ("long ago")
-        self._age[connected] = 0
+        np.minimum(self._age, 254, out=self._age)  # in place, saturating at 255 ("long ago")
+        np.add(self._age, 1, out=self._age)
+        np.copyto(self._age, 0, where=connected)
         hands = connected | (fg & (self._age <= cfg.persist_frames))
         hands = dilate(hands, cfg.human_dilate_px)
         if protected is not None:
