@@ -468,10 +468,22 @@ class EpisodeRenders:
 
     def exo(self, i: int) -> ExoFrame:
         r = self._exo.render(self._poses(self._exo_parts, self._exo_poses, i), shade=False)
-        ids = r.part_id + 1
-        seed = self._seed_lut[ids] if self._seed_ids.size else r.mask
-        grip = self._grip_lut[ids] if self._grip_ids.size else None
-        return ExoFrame(mask=r.mask, seed_mask=seed, depth_m=r.depth_m, grip_mask=grip)
+        mask = r.mask
+        seed = self._lookup(self._seed_lut, r.part_id, mask) if self._seed_ids.size else mask.copy()
+        grip = self._lookup(self._grip_lut, r.part_id, mask) if self._grip_ids.size else None
+        return ExoFrame(mask=mask, seed_mask=seed, depth_m=r.depth_m, grip_mask=grip)
+
+    @staticmethod
+    def _lookup(lut: np.ndarray, part_id: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """``lut[part_id + 1]`` as an (H, W) bool image, looked up on the silhouette's bounding box only
+        (every other pixel is "no part", False): the exoskeleton covers a small part of the frame."""
+        from stages.masks import bbox
+
+        out = np.zeros(mask.shape, dtype=bool)
+        box = bbox(mask)
+        if box is not None:
+            out[box] = lut[part_id[box] + 1]
+        return out
 
     def robot(self, i: int) -> RobotFrame:
         r = self._robot.render(self._poses(self._robot_parts, self._robot_poses, i), shade=True)
