@@ -217,20 +217,16 @@ class TemporalInpainter:
 
 def spatial_inpaint(rgb: np.ndarray, holes: np.ndarray, method: str = "telea", radius_px: int = 3) -> np.ndarray:
     """OpenCV inpainting of ``holes`` (bool) in ``rgb``, run on the holes' bounding box only (speed)."""
-    ys, xs = np.nonzero(holes)
-    if ys.size == 0:
+    box = bbox(holes, 2 * radius_px + 2)  # row/column scans: cheaper than listing the holes' pixels
+    if box is None:
         return rgb
-    pad = 2 * radius_px + 2
-    h, w = holes.shape
-    y0, y1 = max(0, ys.min() - pad), min(h, ys.max() + pad + 1)
-    x0, x1 = max(0, xs.min() - pad), min(w, xs.max() + pad + 1)
     flag = cv2.INPAINT_TELEA if method == "telea" else cv2.INPAINT_NS
-    roi = np.ascontiguousarray(rgb[y0:y1, x0:x1])
-    roi_mask = holes[y0:y1, x0:x1].astype(np.uint8)
+    roi = np.ascontiguousarray(rgb[box])
+    roi_mask = holes[box].astype(np.uint8)
     if roi_mask.all():
         return rgb  # nothing to propagate from: leave as is (the whole region was never visible)
     out = rgb.copy()
-    out[y0:y1, x0:x1] = cv2.inpaint(roi, roi_mask, radius_px, flag)
+    out[box] = cv2.inpaint(roi, roi_mask, radius_px, flag)
     return out
 
 

@@ -76,11 +76,20 @@ def composite_visible(
     box = bbox(visible, pad=feather_px + 1)
     assert box is not None
     vis = visible[box]
-    alpha = feather_alpha(vis, feather_px)
-    edge = vis & (alpha < 1.0)  # only the edge ring is blended: a few percent of the robot's pixels
-    a = alpha[edge][:, None]
-    scene_box = np.asarray(scene_rgb)[box]
-    blend = a * robot_rgb[box][edge].astype(np.float32) + (1.0 - a) * scene_box[edge].astype(np.float32)
-    out_box = out[box]
-    out_box[edge] = np.clip(blend + 0.5, 0, 255).astype(np.uint8)
+    # feather_alpha's ramp, evaluated where it matters: alpha < 1 only on the edge ring (a few
+    # percent of the robot's pixels), which alone is blended
+    k = 2 * feather_px + 1
+    ramp = cv2.blur(vis.astype(np.float32), (k, k), borderType=cv2.BORDER_REPLICATE)
+    ramp *= 0.5
+    ramp += 0.5
+    edge = vis & (ramp < 1.0)
+    # flat indices of the edge pixels in the whole image: row gathers with np.take are several times
+    # faster than boolean indexing of (H, W, 3) crops
+    rows, cols = np.nonzero(edge)
+    flat = (rows + box[0].start) * visible.shape[1] + cols + box[1].start
+    a = ramp[rows, cols][:, None]
+    robot_px = np.take(robot_rgb.reshape(-1, 3), flat, axis=0).astype(np.float32)
+    scene_px = np.take(np.ascontiguousarray(scene_rgb, dtype=np.uint8).reshape(-1, 3), flat, axis=0).astype(np.float32)
+    blend = a * robot_px + (1.0 - a) * scene_px
+    out.reshape(-1, 3)[flat] = np.clip(blend + 0.5, 0, 255).astype(np.uint8)
     return out
