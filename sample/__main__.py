@@ -17,8 +17,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--short", action="store_true", help="~3 s pick-and-lift episodes (for tests)")
     parser.add_argument("--mode", choices=("recorded", "teleop"), default="recorded",
                         help="recorded: exoskeleton MCAP session (default); teleop: robot-domain LeRobot dataset")
+    parser.add_argument("--ideal-encoders", action="store_true",
+                        help="continuous encoder readings (no 12-bit ticks): for accuracy tests")
     args = parser.parse_args(argv)
-    summary = generate_sample(args.out, seed=args.seed, n_episodes=args.episodes, short=args.short, mode=args.mode)
+    summary = generate_sample(args.out, seed=args.seed, n_episodes=args.episodes, short=args.short, mode=args.mode,
+                              ideal_encoders=args.ideal_encoders)
     for ep in summary.episodes:
         print(f"episode {ep['index']}: {ep['source']}, {ep['frames']} frames, {ep['duration_s']} s, "
               f"task {ep['task']!r}")

@@ -299,8 +299,9 @@ class _GtAccumulator:
 class SampleGenerator:
     """Holds the session (scene, kinematics, calibration, renderers) and writes its files."""
 
-    def __init__(self, seed: int = 0) -> None:
+    def __init__(self, seed: int = 0, quantize_encoders: bool = True) -> None:
         self.seed = seed
+        self.quantize_encoders = quantize_encoders  # False: ideal (continuous) encoders, for accuracy tests
         self.scene = build_scene(_rng(seed, _RNG_SCENE))
         self.robot_urdf = str(resolve_urdf(ROBOT_URDF))
         self.exo_urdf = str(resolve_urdf(EXO_URDF))
@@ -348,8 +349,9 @@ class SampleGenerator:
             cal = self.calibration.arms[arm]
             q, w = true_joints(fp, arm, t_s)
             names += encoder_joint_names(arm)
-            cols += [encoders.joints_to_encoders(q, cal.encoder_zero_rad, cal.joint_sign),
-                     encoders.gripper_to_encoder(w, cal.gripper)[:, None]]
+            quant = self.quantize_encoders
+            cols += [encoders.joints_to_encoders(q, cal.encoder_zero_rad, cal.joint_sign, quantize=quant),
+                     encoders.gripper_to_encoder(w, cal.gripper, quantize=quant)[:, None]]
         return names, np.concatenate(cols, axis=1)
 
     # -- files -----------------------------------------------------------------------------------
@@ -461,11 +463,13 @@ class SampleGenerator:
 
 
 def generate_sample(out_dir: str | Path, seed: int = 0, n_episodes: int | None = None, short: bool = False,
-                    mode: Literal["recorded", "teleop"] = "recorded") -> SampleSummary:
+                    mode: Literal["recorded", "teleop"] = "recorded", ideal_encoders: bool = False) -> SampleSummary:
     """Write the sample dataset folder (and ``ground_truth/``) to ``out_dir``; returns what was written.
 
     ``short``: episodes of ~3 s that pick and lift only (for tests); ``n_episodes`` defaults to 3
     (2 when short). ``mode="teleop"`` writes the same tasks in the robot domain as a LeRobot dataset.
+    ``ideal_encoders``: readings not rounded to the rig's 12-bit ticks (everything else unchanged), so
+    the pipeline's own accuracy can be tested below the quantisation bound.
     """
     t_start = time.perf_counter()
     out = Path(out_dir)
@@ -476,7 +480,7 @@ def generate_sample(out_dir: str | Path, seed: int = 0, n_episodes: int | None =
         from sample.teleop import generate_teleop
 
         return generate_teleop(out, seed=seed, n_episodes=n, short=short)
-    gen = SampleGenerator(seed)
+    gen = SampleGenerator(seed, quantize_encoders=not ideal_encoders)
     files = plan_files(gen.scene, gen.fks, seed, n, short)
     gen.calibrate(files)
     (out / "recordings").mkdir(parents=True, exist_ok=True)
