@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -174,24 +175,28 @@ TARGETS: dict[str, tuple[str, float]] = {
 """The issue's targets (key -> comparison, threshold)."""
 
 
-def temporal_flicker(frames: np.ndarray, masks: np.ndarray) -> float:
+def temporal_flicker(frames: np.ndarray, masks: np.ndarray, indices: Sequence[int] | None = None) -> float:
     """Mean absolute change (grey levels) between consecutive frames, over pixels inside both frames' masks.
 
-    frames (N, H, W, 3) uint8, masks (N, H, W) bool (e.g. the robot). Part of the change is real
-    motion: compare a refined sequence against the same measure of its conditioning render (or of
-    another refiner on the same renders), not against zero. 0.0 for fewer than two frames.
+    frames (N, H, W, 3) uint8, masks (N, H, W) bool (e.g. the robot); read one frame at a time, so
+    memmaps stay on disk. ``indices``: the frames that follow each other (e.g. the written ones);
+    default all. Part of the change is real motion: compare a refined sequence against the same
+    measure of its conditioning render (or of another refiner on the same renders), not against zero.
+    0.0 for fewer than two frames.
     """
-    frames = np.asarray(frames)
-    masks = np.asarray(masks, dtype=bool)
+    order = list(range(len(frames))) if indices is None else [int(i) for i in indices]
     total, count = 0.0, 0
-    for t in range(1, len(frames)):
-        both = masks[t] & masks[t - 1]
-        n = int(both.sum())
-        if n == 0:
-            continue
-        diff = np.abs(frames[t].astype(np.int16) - frames[t - 1].astype(np.int16))[both]
-        total += float(diff.mean()) * n
-        count += n
+    prev_rgb = prev_mask = None
+    for i in order:
+        rgb, mask = np.asarray(frames[i]), np.asarray(masks[i], dtype=bool)
+        if prev_rgb is not None:
+            both = mask & prev_mask
+            n = int(both.sum())
+            if n:
+                diff = np.abs(rgb.astype(np.int16) - prev_rgb.astype(np.int16))[both]
+                total += float(diff.mean()) * n
+                count += n
+        prev_rgb, prev_mask = rgb, mask
     return total / count if count else 0.0
 
 

@@ -21,6 +21,7 @@ class EpisodeRecord:
     kept: bool = False
     reasons: list[str] = field(default_factory=list)
     dataset_episode: int | None = None  # its episode_index in the output
+    robot_flicker: float | None = None  # grey levels: fidelity.metrics.temporal_flicker of the written robot
 
 
 @dataclass
@@ -136,6 +137,8 @@ class RunReport:
         lines.append(f"{'episode':<28}{'in':>6}{'ingested':>10}{'out':>6}  status")
         for e in self.episodes:
             status = f"-> episode {e.dataset_episode}" if e.kept else "rejected: " + "; ".join(e.reasons)
+            if e.robot_flicker is not None:
+                status += f" (robot flicker {e.robot_flicker:.2f})"
             lines.append(f"{e.label:<28}{e.frames_in:>6}{e.frames_ingested:>10}{e.frames_out:>6}  {status}")
         return "\n".join(lines) + "\n"
 

@@ -258,6 +258,12 @@ class EpisodeSink:
         timing.frames += written.frames
         self._print(f"[{'write':<15} {src.index + 1:>3}/{len(self.graphs)}] {src.label}: {written.frames} frames, "
                     f"{written.seconds:.2f} s -> episode {written.episode_index}")
+        if visual is not None and visual.robot_mask is not None and len(visual.robot_mask) == ingested.n_frames:
+            # how much the pasted robot changes between written frames (a learned refiner's flicker shows here)
+            from fidelity.metrics import temporal_flicker
+
+            kept = np.flatnonzero(verdict.frame_keep) if verdict is not None else None
+            rec.robot_flicker = round(temporal_flicker(visual.rgb, visual.robot_mask, kept), 3)
         if self.qa_dir is not None and visual is not None and visual.human_mask is not None:
             self._write_qa(written.episode_index, ingested, visual)
 

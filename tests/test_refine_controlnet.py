@@ -363,6 +363,12 @@ def test_pipeline_adapt_with_controlnet_on_the_short_sample(
     assert pipeline_main(args) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["stages"]["visual"]["computed"] == 2
+    # the run report carries the written robot's flicker per episode. Measured: classical ~16 grey levels
+    # (the shaded robot moves), tiny random ControlNet ~0.25 (its shared-noise pattern sticks to the image)
+    classical = json.loads((short_sample["adapted"] / "report.json").read_text())
+    for ep_cn, ep_classic in zip(report["episodes"], classical["episodes"], strict=True):
+        assert ep_classic["robot_flicker"] > 1.0
+        assert 0.0 <= ep_cn["robot_flicker"] < ep_classic["robot_flicker"]
     _, cn_eps, _ = open_converted(out)
     _, classic_eps, _ = open_converted(short_sample["adapted"])
     gt_dir = short_sample["recorded"] / "ground_truth"
