@@ -149,16 +149,16 @@ def pipeline_calibration(true_calibration: Calibration) -> Calibration:
     return true_calibration
 
 
-def dataset_yaml(arms: list[str]) -> dict:
-    """The ``dataset.yaml`` mapping of the sample."""
+def dataset_yaml(arms: list[str], task: str = TASK_TEXT, exoskeleton_urdf: str = EXO_URDF) -> dict:
+    """The ``dataset.yaml`` mapping of the sample (the robot play dataset passes its own task and "exoskeleton")."""
     return {
-        "task": TASK_TEXT,
+        "task": task,
         "robot": {
             "urdf": ROBOT_URDF,
             "arms": {arm: {"joints": list(ARM_JOINTS), "tcp_link": TCP_LINK, "tcp_offset_m": list(TCP_OFFSET_M)}
                      for arm in arms},
         },
-        "exoskeleton": {"urdf": EXO_URDF},
+        "exoskeleton": {"urdf": exoskeleton_urdf},
         "sampling": "none",
     }
 

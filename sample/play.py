@@ -52,6 +52,7 @@ from sample.generate import (
     TCP_LINK,
     TCP_OFFSET_M,
     _rng,
+    dataset_yaml,
 )
 from sample.io import save_npz, write_yaml
 from sample.motion import SEED_Q_RAD, KeyTrack
@@ -109,16 +110,7 @@ _RNG_PLAY_KEYS, _RNG_PLAY_CLOCK, _RNG_PLAY_FRAME, _RNG_PLAY_JOINT_NOISE, _RNG_PL
 
 def play_dataset_yaml(arms: list[str]) -> dict:
     """``dataset.yaml`` of the play dataset: the robot is its own "exoskeleton" (identical kinematics and geometry)."""
-    return {
-        "task": PLAY_TASK,
-        "robot": {
-            "urdf": ROBOT_URDF,
-            "arms": {arm: {"joints": list(ARM_JOINTS), "tcp_link": TCP_LINK, "tcp_offset_m": list(TCP_OFFSET_M)}
-                     for arm in arms},
-        },
-        "exoskeleton": {"urdf": ROBOT_URDF},
-        "sampling": "none",
-    }
+    return dataset_yaml(arms, task=PLAY_TASK, exoskeleton_urdf=ROBOT_URDF)
 
 
 def play_calibration(scene: Scene) -> Calibration:
