@@ -27,11 +27,10 @@ from render import diffusion as dm
 def full_size_models(seed: int = 0) -> dm.DiffusionModels:
     """Stable Diffusion 1.5's architecture (configs as published), randomly initialised, + a 4-channel ControlNet."""
     from diffusers import AutoencoderKL, UNet2DConditionModel
-    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
+    from transformers import CLIPTextConfig, CLIPTextModel
 
     torch.manual_seed(seed)
-    vocab = dm._byte_level_vocab()
-    tokenizer = CLIPTokenizer(vocab=vocab, merges=[])
+    tokenizer = dm.byte_level_tokenizer()
     text_encoder = CLIPTextModel(CLIPTextConfig(hidden_size=768, intermediate_size=3072, num_attention_heads=12,
                                                 num_hidden_layers=12, vocab_size=49408, max_position_embeddings=77,
                                                 projection_dim=768)).eval()
@@ -40,8 +39,7 @@ def full_size_models(seed: int = 0) -> dm.DiffusionModels:
                         up_block_types=("UpDecoderBlock2D",) * 4, sample_size=512).eval()
     unet = UNet2DConditionModel(sample_size=64, cross_attention_dim=768, attention_head_dim=8,
                                 block_out_channels=(320, 640, 1280, 1280), layers_per_block=2).eval()
-    tiny = dm.tiny_models(seed, conditioning_channels=None)
-    models = dm.DiffusionModels(tokenizer, text_encoder, vae, unet, tiny.scheduler_config)
+    models = dm.DiffusionModels(tokenizer, text_encoder, vae, unet, dict(dm.SD15_SCHEDULER_CONFIG))
     models.controlnet = dm.controlnet_from_unet(unet, models.vae_scale_factor, 4).eval()
     return models
 

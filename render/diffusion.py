@@ -174,8 +174,16 @@ def controlnet_from_unet(unet: Any, vae_scale_factor: int = 8, conditioning_chan
                                      conditioning_embedding_out_channels=channels)
 
 
-def _byte_level_vocab() -> dict[str, int]:
-    """A CLIP-style vocabulary of single byte-level symbols (no merges): enough to tokenise any text."""
+SD15_SCHEDULER_CONFIG: dict[str, Any] = {
+    "num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear",
+    "prediction_type": "epsilon", "clip_sample": False, "set_alpha_to_one": False, "steps_offset": 1}
+"""Stable Diffusion 1.5's noise schedule (for models built from configs rather than loaded)."""
+
+
+def byte_level_tokenizer() -> Any:
+    """A CLIP tokenizer over single byte-level symbols (no merges): tokenises any text, needs no download."""
+    from transformers import CLIPTokenizer
+
     printable = [*range(ord("!"), ord("~") + 1), *range(ord("¡"), ord("¬") + 1), *range(ord("®"), ord("ÿ") + 1)]
     symbols = [chr(b) for b in printable] + [chr(256 + k) for k in range(256 - len(printable))]
     vocab: dict[str, int] = {}
@@ -184,7 +192,7 @@ def _byte_level_vocab() -> dict[str, int]:
             vocab[s + suffix] = len(vocab)
     vocab["<|startoftext|>"] = len(vocab)
     vocab["<|endoftext|>"] = len(vocab)
-    return vocab
+    return CLIPTokenizer(vocab=vocab, merges=[])
 
 
 def tiny_models(seed: int = 0, conditioning_channels: int | None = 4, width: int = 32) -> DiffusionModels:
@@ -192,15 +200,14 @@ def tiny_models(seed: int = 0, conditioning_channels: int | None = 4, width: int
     cross-attention, a CLIP text encoder and a byte-level tokenizer; ``conditioning_channels=None``: no
     ControlNet. Built offline from configs, for tests and CPU demos of the real code paths."""
     from diffusers import AutoencoderKL, UNet2DConditionModel
-    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
+    from transformers import CLIPTextConfig, CLIPTextModel
 
     torch.manual_seed(seed)
-    vocab = _byte_level_vocab()
-    tokenizer = CLIPTokenizer(vocab=vocab, merges=[])
+    tokenizer = byte_level_tokenizer()
     text_cfg = CLIPTextConfig(hidden_size=width, intermediate_size=2 * width, num_attention_heads=4,
-                              num_hidden_layers=2, vocab_size=len(vocab), max_position_embeddings=77,
-                              bos_token_id=vocab["<|startoftext|>"], eos_token_id=vocab["<|endoftext|>"],
-                              pad_token_id=vocab["<|endoftext|>"])
+                              num_hidden_layers=2, vocab_size=len(tokenizer), max_position_embeddings=77,
+                              bos_token_id=tokenizer.bos_token_id, eos_token_id=tokenizer.eos_token_id,
+                              pad_token_id=tokenizer.eos_token_id)
     text_encoder = CLIPTextModel(text_cfg).eval()
     # 4 levels: an 8x VAE like SD's, so latents of a 640x360 frame stay 80x45 (attention is quadratic in them)
     vae = AutoencoderKL(in_channels=3, out_channels=3, latent_channels=4, layers_per_block=1, norm_num_groups=8,
@@ -210,11 +217,7 @@ def tiny_models(seed: int = 0, conditioning_channels: int | None = 4, width: int
                                 block_out_channels=(width, 2 * width), cross_attention_dim=width, attention_head_dim=4,
                                 down_block_types=("CrossAttnDownBlock2D", "DownBlock2D"),
                                 up_block_types=("UpBlock2D", "CrossAttnUpBlock2D")).eval()
-    # SD 1.5's noise schedule
-    scheduler_config = {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012,
-                        "beta_schedule": "scaled_linear", "prediction_type": "epsilon", "clip_sample": False,
-                        "set_alpha_to_one": False, "steps_offset": 1}
-    models = DiffusionModels(tokenizer, text_encoder, vae, unet, scheduler_config)
+    models = DiffusionModels(tokenizer, text_encoder, vae, unet, dict(SD15_SCHEDULER_CONFIG))
     if conditioning_channels is not None:
         models.controlnet = controlnet_from_unet(unet, models.vae_scale_factor, conditioning_channels).eval()
     return models
@@ -233,9 +236,12 @@ def make_scheduler(name: str, config: dict[str, Any]) -> Any:
 
 @torch.no_grad()
 def encode_prompt(models: DiffusionModels, prompts: Sequence[str], device: torch.device | str) -> torch.Tensor:
-    """(len(prompts), 77, D) text embeddings (the last hidden state, as SD 1.5 uses)."""
-    tok = models.tokenizer(list(prompts), padding="max_length", max_length=models.tokenizer.model_max_length
-                           if models.tokenizer.model_max_length < 10_000 else 77, truncation=True,
+    """(len(prompts), 77, D) text embeddings (the last hidden state, as SD 1.5 uses).
+
+    Prompts are padded / truncated to the text encoder's positions (77 for CLIP), not to the
+    tokenizer's ``model_max_length``, which a tokenizer built in memory leaves unset."""
+    tok = models.tokenizer(list(prompts), padding="max_length",
+                           max_length=models.text_encoder.config.max_position_embeddings, truncation=True,
                            return_tensors="pt")
     dtype = next(models.text_encoder.parameters()).dtype
     return models.text_encoder(tok.input_ids.to(device)).last_hidden_state.to(dtype)
