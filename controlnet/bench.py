@@ -64,7 +64,7 @@ def bench(full_size: bool = False, short_side: int = 512, steps: int = 2, batch:
     rng = np.random.default_rng(0)
     render = rng.integers(0, 256, (batch, height, width, 3), dtype=np.uint8)
     mask = np.ones((batch, height, width), bool)
-    cond = dm.to_tensor(fit.to_model(dm.condition_images(render, mask, 4)), dev, dt)
+    cond = dm.to_tensor(fit.to_model(dm.condition_pixels(render, mask, 4)), dev, dt) / 255.0
     noise = sampler.initial_noise(fit, 0)
     sampler.sample(cond, noise)  # warm-up (kernels, allocator)
     if dev.type == "cuda":

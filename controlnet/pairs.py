@@ -96,7 +96,7 @@ def build_pairs(play: Sequence[str | Path], folder: str | Path, size_multiple: i
     """Render and fit every usable play frame into ``folder`` (``condition.u8``, ``target.u8``, ``pairs.json``)."""
     import json
 
-    from render.diffusion import FrameFit
+    from render.diffusion import FrameFit, condition_pixels
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -112,9 +112,8 @@ def build_pairs(play: Sequence[str | Path], folder: str | Path, size_multiple: i
             elif (h, w) != (fit.height, fit.width):
                 raise InputError(f"play frames are {w}x{h} but earlier ones are {fit.width}x{fit.height}",
                                  file=label.split("#")[0])
-            cond = render if conditioning_channels == 3 else np.concatenate([render, mask[..., None] * np.uint8(255)],
-                                                                            -1)
-            f_cond.write(np.ascontiguousarray(fit.to_model(cond[None], interpolation="area")[0]).tobytes())
+            cond = condition_pixels(render[None], mask[None], conditioning_channels)
+            f_cond.write(np.ascontiguousarray(fit.to_model(cond, interpolation="area")[0]).tobytes())
             f_target.write(np.ascontiguousarray(fit.to_model(real[None], interpolation="area", pad="edge")[0])
                            .tobytes())
             sources.append(label)

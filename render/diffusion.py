@@ -296,14 +296,23 @@ class FrameFit:
         return np.stack([o.reshape(self.height, self.width, -1) for o in out])
 
 
-def condition_images(render_rgb: np.ndarray, robot_mask: np.ndarray, channels: int) -> np.ndarray:
-    """(B, H, W, channels) float32 in [0, 1]: the render's RGB, plus the robot mask when channels == 4."""
-    rgb = np.asarray(render_rgb, dtype=np.float32) / 255.0
+def condition_pixels(render_rgb: np.ndarray, robot_mask: np.ndarray, channels: int) -> np.ndarray:
+    """(B, H, W, channels) uint8: the render's RGB, plus the robot mask as 0/255 when channels == 4.
+
+    Training pairs store these and inference fits them the same way (``FrameFit.to_model`` on uint8),
+    so the ControlNet sees at inference exactly the kind of condition it was trained on."""
+    rgb = np.asarray(render_rgb, dtype=np.uint8)
     if channels == 3:
         return rgb
     if channels == 4:
-        return np.concatenate([rgb, np.asarray(robot_mask, dtype=np.float32)[..., None]], axis=-1)
+        mask = np.asarray(robot_mask, dtype=bool).astype(np.uint8) * np.uint8(255)
+        return np.concatenate([rgb, mask[..., None]], axis=-1)
     raise ValueError(f"a ControlNet conditioned on {channels} channels is not supported (3: RGB, 4: RGB + mask)")
+
+
+def condition_images(render_rgb: np.ndarray, robot_mask: np.ndarray, channels: int) -> np.ndarray:
+    """(B, H, W, channels) float32 in [0, 1]: :func:`condition_pixels` scaled."""
+    return condition_pixels(render_rgb, robot_mask, channels).astype(np.float32) / 255.0
 
 
 def to_tensor(images: np.ndarray, device: torch.device | str, dtype: torch.dtype) -> torch.Tensor:

@@ -226,8 +226,9 @@ class ControlNetRefiner:
             self._noise = self.sampler.initial_noise(self._fit, self.config.seed)
             self._previous = None
         fit = self._fit
-        cond = dm.condition_images(robot_rgb[todo], robot_mask[todo], self.models.conditioning_channels)
-        cond_t = dm.to_tensor(fit.to_model(cond, interpolation="area"), self.device, self.dtype)
+        # fitted as uint8, like the training pairs (and 4x less to resize than float)
+        cond = dm.condition_pixels(robot_rgb[todo], robot_mask[todo], self.models.conditioning_channels)
+        cond_t = dm.to_tensor(fit.to_model(cond, interpolation="area"), self.device, self.dtype) / 255.0
         if self.config.shared_noise:
             noise, seeds = self._noise, self.config.seed
         else:  # a different draw for every frame of the episode
