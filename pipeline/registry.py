@@ -135,7 +135,9 @@ def visual_fingerprint(ctx: RunContext) -> dict[str, Any]:
            "visual_config": vcfg}
     if vcfg.get("refine") == "controlnet":
         cn = vcfg.get("controlnet") or {}
-        out["weights"] = {k: weights_fingerprint(cn.get(k, "")) for k in ("base_model", "controlnet")}
+        from stages.refine import ControlNetConfig
+
+        out["weights"] = {k: weights_fingerprint(cn.get(k, "")) for k in ControlNetConfig.WEIGHT_KEYS}
     else:  # the learned refiner's options do not change what the classical refiners produce
         out["visual_config"] = {k: v for k, v in vcfg.items() if k != "controlnet"}
     return out

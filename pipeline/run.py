@@ -115,9 +115,6 @@ def project_version() -> str:
     return version
 
 
-WEIGHT_KEYS = ("base_model", "controlnet")
-
-
 def visual_config(config: DatasetConfig, overrides: Sequence[str], root: Path | None = None) -> dict[str, Any]:
     """The visual adaptor's options: dataset.yaml's ``visual:`` mapping, then ``KEY=VALUE`` overrides.
 
@@ -129,12 +126,14 @@ def visual_config(config: DatasetConfig, overrides: Sequence[str], root: Path | 
     """
     import yaml
 
+    from stages.refine import ControlNetConfig
     from stages.visual import VisualConfig
 
+    weight_keys = ControlNetConfig.WEIGHT_KEYS
     merged: dict[str, Any] = copy.deepcopy(dict(config.extra.get("visual") or {}))
     cn = merged.get("controlnet")
     if isinstance(cn, dict) and root is not None:
-        for k in WEIGHT_KEYS:
+        for k in weight_keys:
             if cn.get(k):
                 cn[k] = str((root / str(cn[k])).expanduser().absolute())
     for item in overrides:
@@ -143,7 +142,7 @@ def visual_config(config: DatasetConfig, overrides: Sequence[str], root: Path | 
             raise InputError(f"expected KEY=VALUE, got {item!r}", key="--visual-set")
         value = yaml.safe_load(raw)
         *parents, leaf = key.split(".")
-        if parents == ["controlnet"] and leaf in WEIGHT_KEYS and value:
+        if parents == ["controlnet"] and leaf in weight_keys and value:
             value = str(Path(str(value)).expanduser().absolute())
         node = merged
         for part in parents:
@@ -151,13 +150,7 @@ def visual_config(config: DatasetConfig, overrides: Sequence[str], root: Path | 
         node[leaf] = value
     vcfg = VisualConfig.from_dict(merged)
     if vcfg.refine == "controlnet":
-        for k in WEIGHT_KEYS:
-            folder = getattr(vcfg.controlnet, k)
-            if not folder:
-                raise InputError("refine 'controlnet' needs a local weights folder here", key=f"visual.controlnet.{k}")
-            if not Path(folder).is_dir():
-                raise InputError("weights folder not found (nothing is downloaded)", file=folder,
-                                 key=f"visual.controlnet.{k}")
+        vcfg.controlnet.check_weights()  # before any work, not in the first worker that needs them
     return vcfg.to_dict()
 
 

@@ -20,6 +20,7 @@ follows the camera, not a learned appearance:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import cv2
@@ -142,9 +143,25 @@ class ControlNetConfig:
     dtype: str = "auto"
     compile: str = "auto"
 
+    WEIGHT_KEYS = ("base_model", "controlnet")
+    """The options that name weight folders (resolved as paths, checked, fingerprinted)."""
+
+    def check_weights(self) -> None:
+        """InputError naming the option (and the path) unless both weight folders are given and exist."""
+        what = {"base_model": "a local Stable Diffusion 1.5 folder",
+                "controlnet": "a local ControlNet folder (python -m controlnet train writes one)"}
+        for key in self.WEIGHT_KEYS:
+            folder = getattr(self, key)
+            if not folder:
+                raise InputError(f"refine 'controlnet' needs controlnet.{key}: {what[key]}",
+                                 key=f"visual.controlnet.{key}")
+            if not Path(folder).expanduser().is_dir():
+                raise InputError("weights folder not found (nothing is downloaded)", file=folder,
+                                 key=f"visual.controlnet.{key}")
+
 
 _LOADED: dict[tuple, tuple] = {}
-"""(base, controlnet, device, dtype, compile) -> (models, sampler cache): loading SD takes seconds and
+"""(base, controlnet, device, dtype, compile) -> (models, device, dtype): loading SD takes seconds and
 gigabytes, so a process keeps the last one for all its episodes."""
 
 
@@ -153,12 +170,7 @@ def _load(cfg: ControlNetConfig) -> tuple[Any, Any, Any]:
 
     from render import diffusion as dm
 
-    if not cfg.base_model:
-        raise InputError("refine 'controlnet' needs controlnet.base_model: a local Stable Diffusion 1.5 folder",
-                         key="visual.controlnet.base_model")
-    if not cfg.controlnet:
-        raise InputError("refine 'controlnet' needs controlnet.controlnet: a local ControlNet folder "
-                         "(python -m controlnet train writes one)", key="visual.controlnet.controlnet")
+    cfg.check_weights()
     device = dm.pick_device(cfg.device)
     dtype = dm.pick_dtype(cfg.dtype, device)
     compile_on = cfg.compile == "on" or (cfg.compile == "auto" and device.type == "cuda")
