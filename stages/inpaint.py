@@ -80,7 +80,8 @@ class InpaintResult:
 
 
 class Inpainter(Protocol):
-    """Any inpainting backend: called on the frames of one episode in order."""
+    """Any inpainting backend: called on the frames of one episode in order. Each call returns new arrays
+    (callers may hold a result while later frames are inpainted, e.g. while a refine batch fills)."""
 
     def __call__(self, rgb: np.ndarray, depth_mm: np.ndarray, mask: np.ndarray) -> InpaintResult: ...
 

@@ -302,9 +302,7 @@ def iter_adapted(
             if not config.depth.robot_over_invalid:  # colour still shows the robot over depth holes
                 scene = np.where(mask, background, recorded)
                 visible = robot_in_front(robot.depth_m, scene, config.depth.robot_margin_mm)
-        # the inpainter may reuse its output buffer between frames: keep a copy while the frame waits
-        inp_rgb = inp.rgb if batch_size == 1 else np.array(inp.rgb, copy=True)
-        pending.append(_Pending(i, mask, inp_rgb, robot, out_depth, visible))
+        pending.append(_Pending(i, mask, inp.rgb, robot, out_depth, visible))
         if len(pending) == batch_size:
             yield from flush(pending)
             pending = []
