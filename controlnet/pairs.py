@@ -65,19 +65,16 @@ def play_roots(play: Sequence[str | Path]) -> list[tuple[Path, list[Path]]]:
 def iter_play_frames(play: Sequence[str | Path], frame_stride: int = 1) -> Iterator[tuple[str, np.ndarray,
                                                                                       np.ndarray, np.ndarray]]:
     """(label, render RGB (H, W, 3), robot mask (H, W), real RGB (H, W, 3)) for every ``frame_stride``-th frame."""
-    from kinematics.chain import ArmKinematics
-    from kinematics.descriptions import resolve_urdf
     from schemas.calibration import load_calibration
     from schemas.config import DatasetPaths, load_dataset_config
-    from stages.ingest import ingest_episode, scan_episodes
+    from stages.ingest import ingest_episode, robot_joint_lower_rad, scan_episodes
     from stages.visual import EpisodeRenders
 
     for root, files in play_roots(play):
         paths = DatasetPaths(root)
         config = load_dataset_config(paths.dataset_yaml)
         calibration = load_calibration(paths.calibration_yaml)
-        urdf = resolve_urdf(config.robot_urdf)
-        lower = {arm: ArmKinematics(urdf, list(spec.joints)).joint_lower_rad for arm, spec in config.arms.items()}
+        lower = robot_joint_lower_rad(config)
         for path in files:
             for span in scan_episodes(path):
                 ep = ingest_episode(span, config, calibration, lower)

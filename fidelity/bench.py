@@ -28,19 +28,16 @@ from fidelity.qa import EpisodeQA
 
 def run(dataset_dir: Path, out_dir: Path, episodes: int | None, visual_cfg: Any) -> dict[str, Any]:
     """Ingest, adapt and evaluate; returns the JSON-able report."""
-    from kinematics.chain import ArmKinematics
-    from kinematics.descriptions import resolve_urdf
     from schemas.calibration import load_calibration
     from schemas.config import DatasetPaths, load_dataset_config
     from stages.depth_adapt import reference_scene
-    from stages.ingest import ingest_episode, read_reference, scan_episodes
+    from stages.ingest import ingest_episode, read_reference, robot_joint_lower_rad, scan_episodes
     from stages.visual import Profile, visual_episode
 
     paths = DatasetPaths(Path(dataset_dir))
     config = load_dataset_config(paths.dataset_yaml)
     calibration = load_calibration(paths.calibration_yaml)
-    urdf = resolve_urdf(config.robot_urdf)
-    lower = {a: ArmKinematics(urdf, list(s.joints)).joint_lower_rad for a, s in config.arms.items()}
+    lower = robot_joint_lower_rad(config)
     reference = None
     t0 = time.perf_counter()
     if paths.reference_mcap is not None:

@@ -611,6 +611,15 @@ class _EpisodeIngest:
         return out
 
 
+def robot_joint_lower_rad(config: DatasetConfig) -> dict[str, np.ndarray]:
+    """Each arm's lower joint limits (7,) from the robot URDF: the ``joint_lower_rad`` of :func:`ingest_episode`."""
+    from kinematics.chain import ArmKinematics
+    from kinematics.descriptions import resolve_urdf
+
+    urdf = resolve_urdf(config.robot_urdf)
+    return {arm: ArmKinematics(urdf, list(spec.joints)).joint_lower_rad for arm, spec in config.arms.items()}
+
+
 def ingest_episode(
     span: EpisodeSpan,
     config: DatasetConfig,
