@@ -1,9 +1,11 @@
 """Visual QA a person can look at: per episode an MP4 (input | masks | adapted) and a contact sheet PNG.
 
-The masks panel shows the recorded frame dimmed, the human/exoskeleton region tinted red and the
-visible robot (after the z-test) outlined in green: a glance tells whether the hands were caught,
-whether a held object survived and whether the robot hides behind what is in front of it.
-The contact sheet has one row per sampled frame and a fourth column with the adapted depth.
+The masks panel shows the recorded frame dimmed, the human/exoskeleton region tinted red, the
+visible robot (after the z-test) outlined in green and kept foreground the masks were unsure of
+(:attr:`stages.masks.MaskResult.uncertain`) tinted yellow: a glance tells whether the hands were
+caught, whether a held object survived and whether the robot hides behind what is in front of it.
+The contact sheet has one row per sampled frame and a fourth column with the adapted depth, plus a
+last row for the frame with the most uncertain pixels (where a miss is likeliest), if any.
 """
 
 from __future__ import annotations
@@ -23,11 +25,16 @@ PANEL_SCALE = 0.5
 """Each panel is drawn at this fraction of the frame size (640x360 -> 320x180; three panels per row)."""
 
 
-def mask_panel(rgb: np.ndarray, human_mask: np.ndarray, robot_mask: np.ndarray | None) -> np.ndarray:
-    """The frame dimmed, the human region tinted red, the robot's visible silhouette outlined in green."""
+def mask_panel(rgb: np.ndarray, human_mask: np.ndarray, robot_mask: np.ndarray | None,
+               uncertain_mask: np.ndarray | None = None) -> np.ndarray:
+    """The frame dimmed, the human region tinted red, uncertain kept foreground yellow, the robot's
+    visible silhouette outlined in green."""
     out = (rgb.astype(np.float32) * 0.6).astype(np.uint8)
     red = np.array([255, 40, 40], np.float32)
     out[human_mask] = (0.45 * out[human_mask] + 0.55 * red).astype(np.uint8)
+    if uncertain_mask is not None and uncertain_mask.any():
+        yellow = np.array([255, 230, 0], np.float32)
+        out[uncertain_mask] = (0.35 * out[uncertain_mask] + 0.65 * yellow).astype(np.uint8)
     if robot_mask is not None and robot_mask.any():
         contours, _ = cv2.findContours(robot_mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(out, contours, -1, (40, 255, 40), 1)
@@ -66,6 +73,7 @@ class EpisodeQA:
         picks = np.linspace(0, max(n_frames - 1, 0), min(sheet_rows, max(n_frames, 1)))
         self._sheet_at = {int(i) for i in picks.round()}
         self._rows: list[np.ndarray] = []
+        self._most_uncertain: tuple[int, int, np.ndarray] | None = None  # (pixels, frame, sheet row)
         self._container: av.container.OutputContainer | None = None
         self._stream = None
 
@@ -77,11 +85,14 @@ class EpisodeQA:
         self._stream.options = {"crf": "23", "preset": "veryfast"}
 
     def add(self, index: int, input_rgb: np.ndarray, adapted_rgb: np.ndarray, human_mask: np.ndarray,
-            robot_mask: np.ndarray | None, adapted_depth_mm: np.ndarray | None = None) -> None:
+            robot_mask: np.ndarray | None, adapted_depth_mm: np.ndarray | None = None,
+            uncertain_mask: np.ndarray | None = None) -> None:
         """Add frame ``index`` (its recorded colour, adapted colour, masks and adapted depth)."""
+        n_uncertain = 0 if uncertain_mask is None else int(np.count_nonzero(uncertain_mask))
         panels = [
             _label(_small(input_rgb, self.scale), f"input #{index}"),
-            _label(_small(mask_panel(input_rgb, human_mask, robot_mask), self.scale), "masks"),
+            _label(_small(mask_panel(input_rgb, human_mask, robot_mask, uncertain_mask), self.scale),
+                   f"masks ({n_uncertain} px unsure)" if n_uncertain else "masks"),
             _label(_small(adapted_rgb, self.scale), "adapted"),
         ]
         row = np.concatenate(panels, axis=1)
@@ -90,16 +101,22 @@ class EpisodeQA:
         frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(row), format="rgb24")
         for packet in self._stream.encode(frame):
             self._container.mux(packet)
-        if index in self._sheet_at:
+        best = self._most_uncertain
+        wanted = index in self._sheet_at
+        if wanted or (n_uncertain > 0 and (best is None or n_uncertain > best[0])):
             extra = _small(depth_panel(adapted_depth_mm), self.scale) if adapted_depth_mm is not None else None
             sheet_row = row if extra is None else np.concatenate([row, _label(extra, "depth")], axis=1)
-            self._rows.append(sheet_row)
+            if wanted:
+                self._rows.append(sheet_row)
+            if n_uncertain > 0 and (best is None or n_uncertain > best[0]):
+                self._most_uncertain = (n_uncertain, index, sheet_row)
 
     def callback(self, input_rgb: np.ndarray) -> Callable[[AdaptedFrame], None]:
         """An ``on_frame`` for :func:`stages.visual.visual_episode`: ``input_rgb`` is the episode's (N, H, W, 3)."""
 
         def on_frame(fr: AdaptedFrame) -> None:
-            self.add(fr.index, input_rgb[fr.index], fr.rgb, fr.human_mask, fr.robot_mask, fr.depth_mm)
+            self.add(fr.index, input_rgb[fr.index], fr.rgb, fr.human_mask, fr.robot_mask, fr.depth_mm,
+                     fr.uncertain_mask)
 
         return on_frame
 
@@ -110,7 +127,10 @@ class EpisodeQA:
                 self._container.mux(packet)
             self._container.close()
             self._container = None
-        if self._rows:
-            sheet = np.concatenate(self._rows, axis=0)
+        rows = list(self._rows)
+        if self._most_uncertain is not None and self._most_uncertain[1] not in self._sheet_at:
+            rows.append(self._most_uncertain[2])  # where a miss is likeliest: worth a look
+        if rows:
+            sheet = np.concatenate(rows, axis=0)
             cv2.imwrite(str(self.sheet_path), sheet[..., ::-1])
         return self.video_path, self.sheet_path

@@ -22,6 +22,7 @@ class EpisodeRecord:
     reasons: list[str] = field(default_factory=list)
     dataset_episode: int | None = None  # its episode_index in the output
     robot_flicker: float | None = None  # grey levels: fidelity.metrics.temporal_flicker of the written robot
+    uncertain: dict[str, Any] | None = None  # kept foreground the masks were unsure of: see uncertain_summary
 
 
 @dataclass
@@ -118,6 +119,11 @@ class RunReport:
             lines.append("  drops: " + ", ".join(f"{k} {v}" for k, v in sorted(drops.items())))
         for e in self.rejected:
             lines.append(f"  rejected {e.label}: {'; '.join(e.reasons)}")
+        unsure = [e for e in self.episodes if e.uncertain and e.uncertain.get("frames")]
+        if unsure:
+            frames = sum(e.uncertain["frames"] for e in unsure)
+            lines.append(f"  masks unsure (kept foreground that may be a person) in {frames} frames of "
+                         f"{len(unsure)} episode(s): yellow on the QA sheets, frames in report.json")
         if self.qa:
             lines.append(f"  QA (input | masks | adapted): {self.output}/qa/ ({len(self.qa)} videos + contact sheets)")
         return lines
@@ -139,6 +145,10 @@ class RunReport:
             status = f"-> episode {e.dataset_episode}" if e.kept else "rejected: " + "; ".join(e.reasons)
             if e.robot_flicker is not None:
                 status += f" (robot flicker {e.robot_flicker:.2f})"
+            if e.uncertain and e.uncertain.get("frames"):
+                u = e.uncertain
+                status += (f" [masks unsure in {u['frames']} frames, most at frame {u['worst_frames'][0]}: "
+                           f"{u['max_px']} px; see the QA sheet]")
             lines.append(f"{e.label:<28}{e.frames_in:>6}{e.frames_ingested:>10}{e.frames_out:>6}  {status}")
         return "\n".join(lines) + "\n"
 
@@ -146,3 +156,16 @@ class RunReport:
         """``report.json`` and ``report.txt`` into ``folder``."""
         (folder / "report.json").write_text(json.dumps(self.to_dict(), indent=2) + "\n")
         (folder / "report.txt").write_text(self.to_text())
+
+
+def uncertain_summary(uncertain_mask: Any, top: int = 5) -> dict[str, Any]:
+    """Per-episode summary of :attr:`VisualEpisode.uncertain_mask` (N, H, W) bool for the run report:
+    frames with any unsure pixel, their share, total and largest pixel counts, the worst frames."""
+    import numpy as np
+
+    counts = np.asarray([int(np.count_nonzero(m)) for m in uncertain_mask], dtype=np.int64)
+    n = len(counts)
+    worst = [int(i) for i in np.argsort(-counts, kind="stable")[:top] if counts[i] > 0]
+    frames = int(np.count_nonzero(counts))
+    return {"frames": frames, "frames_frac": round(frames / max(n, 1), 4), "px_total": int(counts.sum()),
+            "max_px": int(counts.max(initial=0)), "worst_frames": worst}

@@ -42,7 +42,7 @@ from pipeline.dag import (
     episode_sources,
 )
 from pipeline.executor import Executor, make_executor
-from pipeline.report import EpisodeRecord, RunReport
+from pipeline.report import EpisodeRecord, RunReport, uncertain_summary
 from schemas.calibration import load_calibration
 from schemas.config import DatasetConfig, DatasetPaths, load_dataset_config
 from schemas.errors import InputError
@@ -257,6 +257,9 @@ class EpisodeSink:
 
             kept = np.flatnonzero(verdict.frame_keep) if verdict is not None else None
             rec.robot_flicker = round(temporal_flicker(visual.rgb, visual.robot_mask, kept), 3)
+        uncertain = getattr(visual, "uncertain_mask", None)
+        if uncertain is not None and len(uncertain) == ingested.n_frames:
+            rec.uncertain = uncertain_summary(uncertain)
         if self.qa_dir is not None and visual is not None and visual.human_mask is not None:
             self._write_qa(written.episode_index, ingested, visual)
 
@@ -268,7 +271,9 @@ class EpisodeSink:
                        n_frames=visual.rgb.shape[0])
         for i in range(visual.rgb.shape[0]):
             robot = None if visual.robot_mask is None else visual.robot_mask[i]
-            qa.add(i, ingested.rgb[i], visual.rgb[i], visual.human_mask[i], robot, visual.depth_mm[i])
+            uncertain = getattr(visual, "uncertain_mask", None)
+            qa.add(i, ingested.rgb[i], visual.rgb[i], visual.human_mask[i], robot, visual.depth_mm[i],
+                   None if uncertain is None or len(uncertain) != visual.rgb.shape[0] else uncertain[i])
         video, sheet = qa.close()
         self.report.qa.append({"episode": episode_index, "video": str(video.relative_to(self.qa_dir.parent)),
                                "sheet": str(sheet.relative_to(self.qa_dir.parent))})

@@ -1,23 +1,29 @@
-"""Image adaptor, step 1: the human-related region of each frame (exoskeleton + hands and arms).
+"""Image adaptor, step 1: the human-related region of each frame (exoskeleton + every human pixel).
 
 The region is the union of
 
 * the **rendered exoskeleton** silhouette (from the encoders and the calibration), dilated a few
   pixels because calibration and encoder errors shift it by that much;
-* the **human's hands and arms**, found geometrically: pixels clearly in front of the scene behind
-  them (:func:`static_background_depth`: the far end of what each pixel shows over the episode,
-  and the empty-workspace reference) whose connected component touches the neighbourhood of the
-  exoskeleton's *handles* (where the hands are, by construction). Seeding from the handles rather
-  than the whole exoskeleton, and protecting a *grip zone* around the rendered fingers
-  (:func:`grip_zone`), keeps a grasped object out of the mask even where it touches the forearm
-  in the picture;
+* every **foreground blob the scene cannot explain as an object**. Foreground is what lies clearly
+  in front of the scene behind it (:func:`static_background_depth`: the far end of what each pixel
+  shows over the episode, and the empty-workspace reference). It is cut into 3-D surfaces at depth
+  discontinuities (:func:`depth_edges`), and a surface is kept as an *object* only when it rests on
+  the scene (somewhere its depth runs continuously into the background: :func:`scene_contact`) and
+  stays low above the table (:class:`SupportPlane`, fitted to the background with Open3D). Anything
+  else -- a hand that enters at the image border, a forearm, a loose sleeve, a shoulder or a head --
+  is human, whether or not an exoskeleton part is in the picture. Blobs touching the exoskeleton's
+  *handles* (where the hands are, by construction) are human too. A *grip zone* around the rendered
+  fingers (:func:`grip_zone`) keeps a grasped object out of the mask even where it touches the
+  forearm in the picture;
 * optionally a **learned segmenter**'s person mask (MediaPipe's bundled selfie segmentation and
-  hand landmarks, or a local SAM-2 checkpoint; off by default: the geometry alone finds every human pixel of the
-  sample, and MediaPipe costs ~20 ms a frame on these CPUs), gated by connectivity so that a
+  hand landmarks, or a local SAM-2 checkpoint; off by default), gated by connectivity so that a
   false positive elsewhere in the scene (a poster, a doll) cannot erase part of the scene;
 * **temporal consistency**: pixels that were human in the last few frames and are still in front
-  of the background stay human, so the mask does not flicker when the link to a handle is broken
-  for one frame (a finger passing in front of a handle, a depth hole).
+  of the background stay human, so the mask does not flicker when a link is broken for one frame.
+
+Kept foreground the rules are least sure of (touching the image border, tall, barely resting on
+the scene, or where a human just was) is returned as ``uncertain`` so a user without ground truth
+can find possible misses (run report, QA contact sheet).
 
 Everything here works on one frame at a time with O(H*W) state, so memory is flat in episode length.
 """
@@ -52,12 +58,28 @@ class MaskConfig:
     human_dilate_px: grow the geometric human mask by this much (depth edges are blurred and lag
         the colour edges by a pixel or two on real sensors).
     min_component_px: foreground blobs smaller than this never seed anything (speckle noise).
+    fg_grow_frac: a surface found in front of the background grows into neighbouring pixels of the
+        same surface that are in front by only this fraction of the tolerance (hysteresis): the part
+        of a person near a surface behind it (a sleeve above the table, a torso's lower edge) is
+        within the sensor tolerance of it, yet it is the person.
     persist_frames: how many frames a pixel stays human after it stops being connected to a seed,
         as long as it is still in front of the background.
     grip_radius_m, grip_tol_mm: the *grip zone* -- pixels within this metric radius of the rendered
         gripper fingers whose depth is within the tolerance of the fingers' depth -- holds the
         grasped object, which must stay in the image even where it touches the forearm in the
         picture (the hand is on the handle, several centimetres from the fingers in 3-D).
+    scene_rule: find humans without the exoskeleton (every foreground surface that does not rest
+        on the scene, or rises above ``object_max_height_m``, is human). False: only blobs touching
+        the handles are (the older rule; misses hands whose exoskeleton is out of the picture).
+    edge_tol_mm, edge_tol_frac: neighbouring pixels whose depths differ by more than
+        ``edge_tol_mm + edge_tol_frac * z`` lie on different surfaces (a forearm in front of a
+        held object in the picture is cut from it there); about 4 sigma of a D4xx's noise.
+    min_contact_px: a surface rests on the scene when at least this many of its pixels run
+        continuously (no depth edge) into background pixels.
+    object_max_height_m: objects are lower than this above the table plane; a taller surface is
+        a person (a forearm rises towards the shoulder, a torso stands beside the table).
+    uncertain_height_frac: kept surfaces taller than this fraction of ``object_max_height_m`` are
+        reported as uncertain (as are kept ones touching the image border or barely resting).
     """
 
     exo_dilate_px: int = 3
@@ -68,9 +90,16 @@ class MaskConfig:
     seed_radius_m: float = 0.06
     human_dilate_px: int = 2
     min_component_px: int = 20
+    fg_grow_frac: float = 0.35
     persist_frames: int = 3
     grip_radius_m: float = 0.04
     grip_tol_mm: float = 40.0
+    scene_rule: bool = True
+    edge_tol_mm: float = 10.0
+    edge_tol_frac: float = 0.02
+    min_contact_px: int = 3
+    object_max_height_m: float = 0.25
+    uncertain_height_frac: float = 0.6
 
 
 class PersonSegmenter(Protocol):
@@ -318,20 +347,154 @@ def median_nonzero(stack_mm: np.ndarray) -> np.ndarray:
     return np.where(k > 0, (lo + hi + 1) // 2, 0).astype(np.uint16)
 
 
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+
+
+def depth_edges(depth_mm: np.ndarray, tol_mm: float, tol_frac: float) -> np.ndarray:
+    """Pixels (H, W) bool with a 4-neighbour on another surface: both valid, depths differing by more
+    than ``tol_mm + tol_frac * z`` (z = the nearer of the two, mm). Invalid (0) neighbours are ignored."""
+    d = depth_mm.astype(np.int32)
+    out = np.zeros(d.shape, dtype=bool)
+    for a, b, ea, eb in (
+        (d[:, 1:], d[:, :-1], out[:, 1:], out[:, :-1]),
+        (d[1:, :], d[:-1, :], out[1:, :], out[:-1, :]),
+    ):
+        near = np.minimum(a, b)
+        jump = (np.abs(a - b) > tol_mm + tol_frac * near) & (near > 0)
+        ea |= jump
+        eb |= jump
+    return out
+
+
+def same_surface_neighbours(region: np.ndarray, pixels: np.ndarray, depth_mm: np.ndarray, tol_mm: float,
+                            tol_frac: float) -> np.ndarray:
+    """``pixels`` with a 4-neighbour in ``region`` on the same surface (depths within the edge tolerance):
+    gives a depth edge's rim pixels back to the surface they belong to, not to the one across the edge.
+
+    Works on the (sparse) ``pixels`` by flat index, not on whole images.
+    """
+    h, w = region.shape
+    out = np.zeros(region.shape, dtype=bool)
+    idx = np.flatnonzero(pixels)
+    if idx.size == 0:
+        return out
+    flat_d = depth_mm.ravel()
+    flat_r = region.ravel()
+    d_i = flat_d[idx].astype(np.int32)
+    row, col = np.divmod(idx, w)
+    hit = np.zeros(idx.size, dtype=bool)
+    for offset, inside in ((1, col < w - 1), (-1, col > 0), (w, row < h - 1), (-w, row > 0)):
+        j = idx[inside] + offset
+        d_j = flat_d[j].astype(np.int32)
+        d_self = d_i[inside]
+        same = flat_r[j] & (d_j > 0) & (np.abs(d_self - d_j) <= tol_mm + tol_frac * np.minimum(d_self, d_j))
+        hit[inside] |= same
+    out.ravel()[idx[hit]] = True
+    return out
+
+
+def scene_contact(core: np.ndarray, scene_px: np.ndarray) -> np.ndarray:
+    """``core`` pixels with a 4-neighbour in ``scene_px``. ``core`` holds no depth-edge pixels, so such
+    a neighbour is on the same surface: the foreground there runs continuously into the scene."""
+    return core & cv2.dilate(_as_u8(scene_px), _CROSS).view(bool)
+
+
+@dataclass(frozen=True)
+class SupportPlane:
+    """The table top in the camera frame: ``height(p) = normal_camera . p + offset_m`` (m, up positive).
+
+    ``inlier_frac``: share of the background points on it (0 when it was not fitted but assumed
+    through the robot bases).
+    """
+
+    normal_camera: np.ndarray  # (3,) unit, pointing up
+    offset_m: float
+    inlier_frac: float = 0.0
+
+    def height_coefficients(self, K: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """(H, W) float32 ``a`` with ``height = depth_m * a + offset_m`` at each pixel (pinhole rays)."""
+        h, w = shape
+        K = np.asarray(K, dtype=np.float64)
+        x = ((np.arange(w) - K[0, 2]) / K[0, 0]).astype(np.float32)
+        y = ((np.arange(h) - K[1, 2]) / K[1, 1]).astype(np.float32)
+        n = np.asarray(self.normal_camera, dtype=np.float32)
+        return (n[0] * x[None, :] + n[1] * y[:, None] + n[2]).astype(np.float32)
+
+    def to_dict(self) -> dict:
+        return {"normal_camera": [round(float(v), 5) for v in self.normal_camera],
+                "offset_m": round(float(self.offset_m), 4), "inlier_frac": round(float(self.inlier_frac), 4)}
+
+
+def fit_support_plane(
+    background_mm: np.ndarray,
+    K: np.ndarray,
+    up_camera: np.ndarray,
+    base_origins_camera: np.ndarray,
+    max_tilt_deg: float = 12.0,
+    max_base_height_m: float = 0.5,
+    stride: int = 4,
+    seed: int = 0,
+) -> SupportPlane:
+    """The table top: the horizontal plane of the background that the robot bases stand on.
+
+    Planes are taken from the background depth (every ``stride``-th pixel) with Open3D's RANSAC,
+    largest first; a plane counts when its normal is within ``max_tilt_deg`` of ``up_camera`` (the
+    bases' z axis) and the bases stand within ``max_base_height_m`` of it; of those, the one nearest
+    the bases wins (the floor and a back wall are planes too). When none qualifies (no reference,
+    a cluttered scene), the plane through the bases' origins with normal ``up_camera`` is used.
+    """
+    import open3d as o3d
+
+    up = np.asarray(up_camera, dtype=np.float64)
+    up /= np.linalg.norm(up)
+    bases = np.asarray(base_origins_camera, dtype=np.float64).reshape(-1, 3)
+    fallback = SupportPlane(up, float(-np.mean(bases @ up)), 0.0)
+    sub = np.asarray(background_mm)[::stride, ::stride].astype(np.float64) * 1e-3
+    vs, us = np.nonzero(sub > 0)
+    if vs.size < 500:
+        return fallback
+    z = sub[vs, us]
+    K = np.asarray(K, dtype=np.float64)
+    pts = np.stack([(us * stride - K[0, 2]) / K[0, 0] * z, (vs * stride - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    total = len(pts)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    o3d.utility.random.seed(seed)  # RANSAC: the same plane on every run
+    best: SupportPlane | None = None
+    best_dist = np.inf
+    for _ in range(4):
+        if len(pcd.points) < 200:
+            break
+        model, inliers = pcd.segment_plane(distance_threshold=0.012, ransac_n=3, num_iterations=200)
+        n, d = np.asarray(model[:3], dtype=np.float64), float(model[3])
+        norm = np.linalg.norm(n)
+        n, d = n / norm, d / norm
+        if n @ up < 0:
+            n, d = -n, -d
+        tilt = np.degrees(np.arccos(np.clip(n @ up, -1.0, 1.0)))
+        base_height = np.abs(bases @ n + d)
+        if tilt <= max_tilt_deg and base_height.max() <= max_base_height_m and base_height.mean() < best_dist:
+            best, best_dist = SupportPlane(n, d, len(inliers) / total), float(base_height.mean())
+        pcd = pcd.select_by_index(inliers, invert=True)
+    return best if best is not None else fallback
+
+
 @dataclass
 class MaskResult:
-    """Masks of one frame, all (H, W) bool. ``human`` is the region to inpaint (exo + hands + arms)."""
+    """Masks of one frame, all (H, W) bool. ``human`` is the region to inpaint (exo + every human pixel)."""
 
     human: np.ndarray
     exo: np.ndarray  # dilated rendered exoskeleton
-    hands: np.ndarray  # geometric + segmenter hands/arms (without the exoskeleton)
+    hands: np.ndarray  # every human pixel found outside the exoskeleton (geometry + segmenter)
+    uncertain: np.ndarray | None = None  # kept foreground the rules are least sure of (not in ``human``)
 
 
 class HumanMasker:
     """Per-episode, per-frame human/exoskeleton masking with O(H*W) state (for temporal consistency).
 
     Build one per episode with the episode's static background depth, then call it on the frames in
-    order. ``segmenter`` is optional; without one only geometry is used.
+    order. ``segmenter`` is optional; without one only geometry is used. ``support`` (the table
+    plane) and ``K`` enable the height rule (objects are low); without them only the contact rule
+    tells objects from people.
     """
 
     def __init__(
@@ -341,15 +504,24 @@ class HumanMasker:
         config: MaskConfig | None = None,
         segmenter: PersonSegmenter | None = None,
         segmenter_threshold: float = 0.5,
+        support: SupportPlane | None = None,
+        K: np.ndarray | None = None,
     ) -> None:
         self.config = config or MaskConfig()
         self.background_mm = np.asarray(background_mm, dtype=np.uint16)
         cfg = self.config
         self._fg_limit = foreground_limit(self.background_mm, cfg.fg_tol_mm, cfg.fg_tol_frac, cfg.fg_tol_per_m2)
+        g = cfg.fg_grow_frac
+        self._fg_weak_limit = foreground_limit(self.background_mm, g * cfg.fg_tol_mm, g * cfg.fg_tol_frac,
+                                               g * cfg.fg_tol_per_m2)
         self.fx = float(fx)
         self.segmenter = segmenter
         self.segmenter_threshold = float(segmenter_threshold)
-        # frames since each pixel was last seed-connected; 255 = never / long ago
+        self.support = support
+        self._height_a = None
+        if support is not None and K is not None:
+            self._height_a = support.height_coefficients(K, self.background_mm.shape)
+        # frames since each pixel was last human; 255 = never / long ago
         self._age = np.full(self.background_mm.shape, 255, dtype=np.uint8)
 
     def __call__(
@@ -384,7 +556,12 @@ class HumanMasker:
         cand = fg & ~exo
         if protected is not None:
             cand &= ~protected
-        if cfg.bridge_px > 0:
+        objects = np.zeros(cand.shape, dtype=bool)
+        uncertain = np.zeros(cand.shape, dtype=bool)
+        if cfg.scene_rule:
+            weak = _fg(depth_mm, self._fg_weak_limit)
+            connected = self._scene_people(depth_mm, weak, exo, protected, cand, seeds, objects, uncertain)
+        elif cfg.bridge_px > 0:
             # connect across thin gaps (invalid-depth lines at depth steps), then keep only pixels that
             # are foreground or have no reading: the bridge itself is not evidence of a human
             bridged = components_touching(dilate(cand, cfg.bridge_px), seeds, cfg.min_component_px)
@@ -395,15 +572,97 @@ class HumanMasker:
             person = self.segmenter(rgb, seeds | connected) >= self.segmenter_threshold
             # gate: a segmenter blob counts only if it touches the exoskeleton or the geometric hands
             connected |= components_touching(person & ~exo, dilate(exo | connected, 1))
-        # temporal consistency: recently human and still in front of the background
+        # temporal consistency: recently human and still in front of the background (not a kept object)
         np.minimum(self._age, 254, out=self._age)  # in place, saturating at 255 ("long ago")
         np.add(self._age, 1, out=self._age)
+        recent = fg & (self._age <= cfg.persist_frames) & ~objects
+        if cfg.scene_rule:
+            # a kept surface lying where a human just was is the likeliest miss: report it
+            uncertain |= objects & (self._age <= cfg.persist_frames)
         np.copyto(self._age, 0, where=connected)
-        hands = connected | (fg & (self._age <= cfg.persist_frames))
-        hands = dilate(hands, cfg.human_dilate_px)
+        hands = dilate(connected | recent, cfg.human_dilate_px)
+        hands &= ~objects  # the dilation grows into the background and depth edges, never into an object
         if protected is not None:
             hands &= ~protected
-        return MaskResult(human=hands | exo, exo=exo, hands=hands & ~exo)
+        uncertain &= ~hands
+        return MaskResult(human=hands | exo, exo=exo, hands=hands & ~exo, uncertain=uncertain)
+
+    def _scene_people(self, depth_mm: np.ndarray, weak_fg: np.ndarray, exo: np.ndarray, protected: np.ndarray | None,
+                      cand: np.ndarray, seeds: np.ndarray, objects_out: np.ndarray, uncertain_out: np.ndarray
+                      ) -> np.ndarray:
+        """The human pixels by the scene rule; fills the kept objects and the uncertain ones.
+
+        Surfaces are the depth-edge-free components of the weak foreground (``weak_fg``, in front by
+        a fraction of the tolerance); a surface counts only where it holds candidates (clearly in
+        front: ``cand``). Works on the candidates' bounding box grown by a margin for the weak band.
+        """
+        cfg = self.config
+        human = np.zeros(cand.shape, dtype=bool)
+        box = bbox(cand, 16)
+        if box is None:
+            return human
+        d, e, w_all = depth_mm[box], exo[box], weak_fg[box]
+        c = w_all & ~e
+        if protected is not None:
+            c &= ~protected[box]
+        rim = c & depth_edges(d, cfg.edge_tol_mm, cfg.edge_tol_frac)
+        core = c & ~rim
+        n, labels = cv2.connectedComponents(_as_u8(core), connectivity=8)
+        if n <= 1:
+            return human
+        area = np.bincount(labels[core & cand[box]], minlength=n)  # pixels clearly in front
+        contact = np.bincount(labels[scene_contact(core, (d > 0) & ~w_all & ~e)], minlength=n)
+        person = contact < cfg.min_contact_px  # floats in front of the scene: nothing holds it up
+        person |= np.bincount(labels[core & seeds[box]], minlength=n) > 0  # at the exoskeleton's handles
+        tall = np.zeros(n, dtype=bool)
+        if self._height_a is not None and self.support is not None:
+            # height above the table (m) = depth * a + offset, on the surfaces' pixels only
+            sel = np.flatnonzero(core)
+            height_m = d.ravel()[sel] * (np.float32(1e-3) * self._height_a[box].ravel()[sel])
+            height_m += np.float32(self.support.offset_m)
+            lab = labels.ravel()[sel]
+            person[lab[height_m > cfg.object_max_height_m]] = True
+            tall[lab[height_m > cfg.uncertain_height_frac * cfg.object_max_height_m]] = True
+        small = area < cfg.min_component_px  # sensor speckle or background noise: neither person nor object
+        person &= ~small
+        person[0] = small[0] = False
+        if small.any():
+            # ... unless it lies against a person or the exoskeleton: a pocket of hand between two links
+            near = dilate(person[labels] | e, max(cfg.bridge_px, 1))
+            pocket = small & (area > 0) & (np.bincount(labels[core & near], minlength=n) > 0)
+            pocket[0] = False
+            person |= pocket
+            small &= ~pocket
+        kept = ~person & ~small
+        kept[0] = False
+        h_img, w_img = cand.shape
+        border = np.zeros(n, dtype=bool)  # components touching the image border (a hand could enter there)
+        rs, cs = box
+        if rs.start == 0:
+            border[labels[0]] = True
+        if rs.stop == h_img:
+            border[labels[-1]] = True
+        if cs.start == 0:
+            border[labels[:, 0]] = True
+        if cs.stop == w_img:
+            border[labels[:, -1]] = True
+        barely = contact < 4 * cfg.min_contact_px
+        people = person[labels]
+        kept_px = kept[labels]
+        # rim pixels of a depth edge go to the surface they continue (a hand's outline is the hand)
+        for _ in range(2):  # twice: a corner's rim pixel touches its surface only through other rim pixels
+            people |= same_surface_neighbours(people, rim, d, cfg.edge_tol_mm, cfg.edge_tol_frac)
+        kept_px |= same_surface_neighbours(kept_px, rim & ~people, d, cfg.edge_tol_mm, cfg.edge_tol_frac)
+        # what is left of the rim (a grazing face a pixel wide) next to a person goes with the person
+        people |= rim & ~kept_px & dilate(people, 1)
+        if cfg.bridge_px > 0:
+            # depth holes inside and along a person (stereo shadows, grazing rims) are the person too
+            people |= dilate(people, cfg.bridge_px) & (d == 0) & ~e
+        human[box] = people
+        objects_out[box] = kept_px
+        unsure = (kept & (border | tall | barely))[labels]
+        uncertain_out[box] = kept_px & dilate(unsure, 1) if unsure.any() else unsure
+        return human
 
 
 # ----------------------------------------------------------------------------------------------

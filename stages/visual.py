@@ -39,7 +39,16 @@ from stages.depth_adapt import (
     robot_in_front,
 )
 from stages.inpaint import FirstSeen, InpaintConfig, make_inpainter, visible_for_learning
-from stages.masks import HumanMasker, MaskConfig, PersonSegmenter, dilate, make_segmenter, static_background_depth
+from stages.masks import (
+    HumanMasker,
+    MaskConfig,
+    PersonSegmenter,
+    SupportPlane,
+    dilate,
+    fit_support_plane,
+    make_segmenter,
+    static_background_depth,
+)
 from stages.overlay import OverlayConfig, composite_visible
 from stages.refine import ControlNetConfig, make_refiner, refine_frames
 
@@ -178,6 +187,21 @@ class Profile:
         return out
 
 
+@dataclass(frozen=True)
+class SceneFrame:
+    """Where the scene is, for the mask rules: pinhole ``K`` and each arm's ``T_camera_base`` (the
+    bases stand on the table and their z axes point up)."""
+
+    K: np.ndarray  # (3, 3)
+    T_camera_base: Mapping[str, np.ndarray]  # arm -> (4, 4)
+
+    def support_plane(self, background_mm: np.ndarray) -> SupportPlane:
+        """The table plane fitted to the background depth (:func:`stages.masks.fit_support_plane`)."""
+        T = [np.asarray(t, dtype=np.float64) for t in self.T_camera_base.values()]
+        up = np.mean([t[:3, 2] for t in T], axis=0)
+        return fit_support_plane(background_mm, self.K, up, np.stack([t[:3, 3] for t in T]))
+
+
 @dataclass
 class AdaptedFrame:
     """One output frame of :func:`iter_adapted` (also what the QA video shows)."""
@@ -188,6 +212,7 @@ class AdaptedFrame:
     human_mask: np.ndarray  # (H, W) bool
     robot_mask: np.ndarray  # (H, W) bool
     inpainted_rgb: np.ndarray  # (H, W, 3) uint8 before the robot overlay
+    uncertain_mask: np.ndarray | None = None  # (H, W) bool: kept foreground the masks are unsure of
 
 
 def compute_masks(
@@ -200,8 +225,14 @@ def compute_masks(
     human_mask_out: np.ndarray,
     segmenter: PersonSegmenter | None = None,
     profile: Profile | None = None,
+    scene: SceneFrame | None = None,
+    uncertain_out: np.ndarray | None = None,
 ) -> FirstSeen:
-    """Pre-pass and pass A: fill ``human_mask_out`` (N, H, W) bool; return the first-seen background."""
+    """Pre-pass and pass A: fill ``human_mask_out`` (N, H, W) bool; return the first-seen background.
+
+    ``scene`` enables the table-height rule of the masks; ``uncertain_out`` (N, H, W) bool, if
+    given, receives the kept foreground the masks are unsure of.
+    """
     prof = profile or Profile()
     n, h, w = depth_mm.shape
     picks = np.unique(np.linspace(0, n - 1, min(config.background_samples, n)).round().astype(int))
@@ -216,7 +247,9 @@ def compute_masks(
             reference.depth_mm if reference is not None else None,
             config.background_quantile,
         )
-    masker = HumanMasker(bg, fx, config.masks, segmenter)
+        support = scene.support_plane(bg) if scene is not None and config.masks.scene_rule else None
+    masker = HumanMasker(bg, fx, config.masks, segmenter, support=support,
+                         K=None if scene is None else scene.K)
     first = FirstSeen(h, w)
     for i in range(n):
         with prof.stage("render_exo"):
@@ -224,6 +257,8 @@ def compute_masks(
         with prof.stage("masks"):
             m = masker(rgb[i], depth_mm[i], exo.mask, exo.seed_mask, exo.depth_m, exo.grip_mask)
             human_mask_out[i] = m.human
+            if uncertain_out is not None and m.uncertain is not None:
+                uncertain_out[i] = m.uncertain
         with prof.stage("inpaint"):
             first.observe(rgb[i], depth_mm[i], visible_for_learning(m.human, config.inpaint.observe_margin_px))
     return first
@@ -321,13 +356,15 @@ def adapt_visual(
     profile: Profile | None = None,
     on_frame: Callable[[AdaptedFrame], None] | None = None,
     frame_keep: np.ndarray | None = None,
+    scene: SceneFrame | None = None,
 ) -> VisualEpisode:
     """Run the whole chain on one episode's frames and return the :class:`VisualEpisode`.
 
     rgb (N, H, W, 3) uint8 and depth_mm (N, H, W) uint16 are read-only inputs (may be memmaps);
-    ``out`` may carry preallocated output arrays (memmaps) for rgb, depth_mm, human_mask and
-    robot_mask; ``on_frame`` sees every adapted frame (QA video, streaming writer); ``frame_keep``:
-    the frames the dataset keeps (see :func:`iter_adapted`).
+    ``out`` may carry preallocated output arrays (memmaps) for rgb, depth_mm, human_mask,
+    robot_mask and uncertain_mask; ``on_frame`` sees every adapted frame (QA video, streaming
+    writer); ``frame_keep``: the frames the dataset keeps (see :func:`iter_adapted`); ``scene``:
+    camera matrix and robot bases (the masks' table-height rule; without it only contact counts).
     """
     cfg = config or VisualConfig()
     n, h, w = depth_mm.shape
@@ -335,6 +372,7 @@ def adapt_visual(
         out = VisualEpisode(
             rgb=np.zeros((n, h, w, 3), np.uint8), depth_mm=np.zeros((n, h, w), np.uint16),
             human_mask=np.zeros((n, h, w), bool), robot_mask=np.zeros((n, h, w), bool),
+            uncertain_mask=np.zeros((n, h, w), bool),
         )
     if out.human_mask is None or out.robot_mask is None:
         raise ValueError("out must provide human_mask and robot_mask arrays")
@@ -342,7 +380,8 @@ def adapt_visual(
         return out
     segmenter = make_segmenter(cfg.segmenter)
     try:
-        first = compute_masks(rgb, depth_mm, renders, fx, reference, cfg, out.human_mask, segmenter, profile)
+        first = compute_masks(rgb, depth_mm, renders, fx, reference, cfg, out.human_mask, segmenter, profile, scene,
+                              out.uncertain_mask)
     finally:
         close = getattr(segmenter, "close", None)
         if close is not None:
@@ -351,6 +390,8 @@ def adapt_visual(
         out.rgb[fr.index] = fr.rgb
         out.depth_mm[fr.index] = fr.depth_mm
         out.robot_mask[fr.index] = fr.robot_mask
+        if out.uncertain_mask is not None:
+            fr.uncertain_mask = out.uncertain_mask[fr.index]
         if on_frame is not None:
             on_frame(fr)
     return out
@@ -520,5 +561,7 @@ def visual_episode(
             seed_links=vcfg.seed_links,
             grip_links=vcfg.grip_links,
         )
+    scene = SceneFrame(K=np.asarray(ep.intrinsics.K, dtype=np.float64),
+                       T_camera_base={a: calibration.arms[a].T_camera_base for a in ep.joints_rad})
     return adapt_visual(ep.rgb, ep.depth_mm, renders, ep.intrinsics.fx, reference, vcfg, out, prof, on_frame,
-                        frame_keep)
+                        frame_keep, scene)

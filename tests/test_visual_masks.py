@@ -48,7 +48,8 @@ def test_dilate_grows_by_radius() -> None:
 
 
 def _scene() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Table at 1 m; exoskeleton bar with a handle; a hand+arm at the handle; a cup in the gripper; a stray box."""
+    """Table at 1 m; exoskeleton bar with a handle; a hand+arm at the handle; a cup in the gripper; a box on the
+    table (its front face runs down into the table: depth 900 mm rising 20 mm a row to the table's 1000)."""
     depth = np.full((H, W), 1000, np.uint16)
     exo = np.zeros((H, W), bool)
     exo[10:14, 10:60] = True  # arm links
@@ -66,16 +67,19 @@ def _scene() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray
     cup[20:26, 52:60] = True  # held between the fingers, touching the gripper only
     depth[cup] = 640
     stray = np.zeros((H, W), bool)
-    stray[40:48, 60:70] = True  # a static-looking object far from the exoskeleton
-    depth[stray] = 900
+    stray[40:52, 60:70] = True  # an object resting on the table far from the exoskeleton
+    depth[40:48, 60:70] = 900
+    depth[48:52, 60:70] = np.array([920, 940, 960, 980], np.uint16)[:, None]  # its base meets the table
     return depth, exo, handle, exo_depth, hand, cup | stray
 
 
-def test_masker_finds_hand_not_held_object_or_stray_object() -> None:
+def test_masker_finds_hand_not_held_object_or_resting_object() -> None:
     depth, exo, handle, exo_depth, hand, not_human = _scene()
+    fingers = np.zeros((H, W), bool)
+    fingers[14:20, 55:58] = True
     bg = np.full((H, W), 1000, np.uint16)
     cfg = MaskConfig(exo_dilate_px=1, seed_radius_m=0.02, human_dilate_px=0)
-    m = HumanMasker(bg, FX, cfg)(np.zeros((H, W, 3), np.uint8), depth, exo, handle, exo_depth)
+    m = HumanMasker(bg, FX, cfg)(np.zeros((H, W, 3), np.uint8), depth, exo, handle, exo_depth, grip_mask=fingers)
     assert m.human[exo].all()
     assert m.human[hand].all()
     # the cup touches only the (dilated) gripper: a 1-px band next to the finger may be masked, the rest not
@@ -86,7 +90,8 @@ def test_masker_finds_hand_not_held_object_or_stray_object() -> None:
 def test_masker_temporal_persistence_is_bounded() -> None:
     depth, exo, handle, exo_depth, hand, _ = _scene()
     bg = np.full((H, W), 1000, np.uint16)
-    cfg = MaskConfig(exo_dilate_px=0, seed_radius_m=0.02, human_dilate_px=0, persist_frames=2)
+    # the seeded rule alone (the scene rule would find the floating arm in every frame anyway)
+    cfg = MaskConfig(exo_dilate_px=0, seed_radius_m=0.02, human_dilate_px=0, persist_frames=2, scene_rule=False)
     masker = HumanMasker(bg, FX, cfg)
     rgb = np.zeros((H, W, 3), np.uint8)
     assert masker(rgb, depth, exo, handle, exo_depth).human[hand].all()

@@ -1,0 +1,168 @@
+"""The scene rule of stages.masks on ray-cast scenes: people are found without the exoskeleton.
+
+A camera 1 m above a table looks down at 45 degrees; boxes stand in for people and objects. Depth
+is ray-cast here (slab test against world-axis boxes), independently of the masks code.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stages.masks import HumanMasker, MaskConfig, SupportPlane, depth_edges, fit_support_plane
+
+H, W = 120, 160
+K = np.array([[120.0, 0.0, 80.0], [0.0, 120.0, 60.0], [0.0, 0.0, 1.0]])
+CAMERA_HEIGHT_M = 1.0
+PITCH = np.deg2rad(45.0)
+# camera axes in the world (x right, y forward, z up): x_cam = x, y_cam = image down, z_cam = view direction
+R_WORLD_CAMERA = np.array([
+    [1.0, 0.0, 0.0],
+    [0.0, -np.sin(PITCH), np.cos(PITCH)],
+    [0.0, -np.cos(PITCH), -np.sin(PITCH)],
+])
+UP_CAMERA = R_WORLD_CAMERA.T @ np.array([0.0, 0.0, 1.0])
+CAMERA_WORLD = np.array([0.0, 0.0, CAMERA_HEIGHT_M])
+
+
+def _rays_world() -> np.ndarray:
+    """(H, W, 3) world directions of the pixels' rays, scaled so that a step of 1 is 1 m of camera z."""
+    us, vs = np.meshgrid(np.arange(W), np.arange(H))
+    r = np.stack([(us - K[0, 2]) / K[0, 0], (vs - K[1, 2]) / K[1, 1], np.ones((H, W))], axis=-1)
+    return r @ R_WORLD_CAMERA.T
+
+
+def _cast(boxes: list[tuple[tuple[float, float, float], tuple[float, float, float]]]) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (mm, uint16) of the table plane z = 0 and ``boxes`` (world min/max corners), and the id of the hit
+    (0 = table, k = box k)."""
+    d = _rays_world()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_best = np.where(d[..., 2] < 0, -CAMERA_HEIGHT_M / d[..., 2], np.inf)
+        hit = np.zeros((H, W), np.int32)
+        for k, (lo, hi) in enumerate(boxes, start=1):
+            t0 = (np.asarray(lo) - CAMERA_WORLD) / d
+            t1 = (np.asarray(hi) - CAMERA_WORLD) / d
+            t_near = np.nanmax(np.minimum(t0, t1), axis=-1)
+            t_far = np.nanmin(np.maximum(t0, t1), axis=-1)
+            ok = (t_near <= t_far) & (t_near > 0) & (t_near < t_best)
+            t_best = np.where(ok, t_near, t_best)
+            hit[ok] = k
+    depth = np.where(np.isfinite(t_best), np.round(t_best * 1000.0), 0).astype(np.uint16)
+    return depth, hit
+
+
+# y (forward) of the table's image centre row: the ray through the principal point hits z = 0 at y = 1 m
+OBJECT = ((-0.16, 0.94, 0.0), (0.0, 1.06, 0.08))  # a box resting on the table
+HAND = ((0.15, 0.80, 0.14), (0.80, 0.88, 0.20))  # a forearm floating 14 cm above the table, out of the right edge
+TORSO = ((-0.80, 0.55, 0.0), (-0.42, 0.75, 0.70))  # leaning on the table at the left edge, 70 cm tall
+BORDER_OBJECT = ((-1.30, 1.20, 0.0), (-0.90, 1.30, 0.06))  # pushed to the left border, resting
+
+
+def _masker(bg: np.ndarray, **cfg: object) -> HumanMasker:
+    base_origin = CAMERA_WORLD * 0  # a robot base on the table, in front of the camera
+    base_camera = R_WORLD_CAMERA.T @ (np.array([0.0, 1.0, 0.0]) + base_origin - CAMERA_WORLD)
+    plane = fit_support_plane(bg, K, UP_CAMERA, base_camera[None])
+    config = MaskConfig(exo_dilate_px=0, human_dilate_px=0, **cfg)
+    return HumanMasker(bg, float(K[0, 0]), config, support=plane, K=K)
+
+
+def _run(masker: HumanMasker, depth: np.ndarray):
+    none = np.zeros((H, W), bool)
+    return masker(np.zeros((H, W, 3), np.uint8), depth, none, none, np.zeros((H, W), np.float32))
+
+
+def test_support_plane_is_the_table_not_the_wall() -> None:
+    table, _ = _cast([])
+    # a back wall 2.2 m ahead takes the upper part of the image
+    wall, hit = _cast([((-5.0, 2.2, 0.0), (5.0, 2.3, 3.0))])
+    assert (hit == 1).mean() > 0.1
+    base_camera = R_WORLD_CAMERA.T @ (np.array([0.0, 1.0, 0.0]) - CAMERA_WORLD)
+    plane = fit_support_plane(wall, K, UP_CAMERA, base_camera[None])
+    assert plane.inlier_frac > 0.3
+    assert np.degrees(np.arccos(plane.normal_camera @ UP_CAMERA)) < 1.0
+    assert abs(plane.offset_m - CAMERA_HEIGHT_M) < 0.01  # the camera is 1 m above it
+    # the height coefficients give back the world height of a box top pixel
+    depth, hit = _cast([OBJECT])
+    a = plane.height_coefficients(K, (H, W))
+    top = hit == 1
+    heights = depth[top] * 1e-3 * a[top] + plane.offset_m
+    assert heights.max() < 0.08 + 0.01 and heights.max() > 0.06
+
+
+def test_support_plane_falls_back_to_the_bases_without_background() -> None:
+    base_camera = R_WORLD_CAMERA.T @ (np.array([0.0, 1.0, 0.0]) - CAMERA_WORLD)
+    plane = fit_support_plane(np.zeros((H, W), np.uint16), K, UP_CAMERA, base_camera[None])
+    assert plane.inlier_frac == 0.0
+    assert abs(float(base_camera @ plane.normal_camera) + plane.offset_m) < 1e-9
+
+
+def test_hand_without_exoskeleton_is_human_resting_object_is_kept() -> None:
+    bg, _ = _cast([])
+    depth, hit = _cast([OBJECT, HAND])
+    hand, obj = hit == 2, hit == 1
+    assert hand[:, -1].any() and hand.sum() > 300  # enters at the right border
+    m = _run(_masker(bg), depth)
+    assert m.human[hand].all()
+    assert not m.human[obj].any()
+    # the exoskeleton-seeded rule alone never sees it: the gap this rule closes
+    old = _run(_masker(bg, scene_rule=False), depth)
+    assert not old.human[hand].any()
+
+
+def test_tall_surface_resting_on_the_table_is_human() -> None:
+    bg, _ = _cast([])
+    depth, hit = _cast([OBJECT, TORSO])
+    torso = hit == 2
+    assert torso.sum() > 300
+    m = _run(_masker(bg), depth)
+    # all of it but the contact band, where it is within 2 cm of the table behind (no depth cue there)
+    behind_mm = bg.astype(np.int32) - depth
+    assert (m.human | (behind_mm < 20))[torso].all()
+    assert m.human[torso].mean() > 0.99
+    assert not m.human[hit == 1].any()
+    # with a height limit above it, the same surface would be an object (and reported as unsure)
+    m = _run(_masker(bg, object_max_height_m=1.0, uncertain_height_frac=0.5), depth)
+    assert not m.human[torso].any()
+    assert m.uncertain[torso].mean() > 0.9
+
+
+def test_object_at_the_border_is_kept_and_reported_unsure() -> None:
+    bg, _ = _cast([])
+    depth, hit = _cast([BORDER_OBJECT, OBJECT])
+    border_obj = hit == 1
+    assert border_obj[:, 0].any()
+    m = _run(_masker(bg), depth)
+    assert not m.human[border_obj].any()
+    # touches the border, where a hand would look the same: reported (not its base, within the table's noise)
+    assert m.uncertain[border_obj].mean() > 0.7
+    assert not m.uncertain[hit != 1].any()
+    assert not m.uncertain[hit == 2].any()  # the object in the middle is sure
+
+
+def test_recently_human_surface_kept_is_reported() -> None:
+    """A surface kept as an object where a person was a frame earlier is the likeliest miss."""
+    bg, _ = _cast([])
+    masker = _masker(bg)
+    depth_hand, hit_hand = _cast([HAND])
+    assert _run(masker, depth_hand).human[hit_hand == 1].all()
+    # next frame: something resting on the table where the forearm was
+    depth_obj, hit_obj = _cast([((0.15, 0.80, 0.0), (0.80, 0.88, 0.08))])
+    m = _run(masker, depth_obj)
+    overlap = (hit_obj == 1) & (hit_hand == 1)
+    assert overlap.any() and not m.human[overlap].any()
+    assert m.uncertain[overlap].any()
+
+
+def test_depth_edges_mark_both_sides_of_a_jump_only() -> None:
+    d = np.full((5, 6), 1000, np.uint16)
+    d[:, 3:] = 700  # a 300 mm step between columns 2 and 3
+    d[0, 0] = 0  # invalid pixels are no edge
+    e = depth_edges(d, 10.0, 0.02)
+    assert e[:, 2].all() and e[:, 3].all()
+    assert not e[:, [0, 1, 4, 5]].any()
+    smooth = np.tile(np.arange(1000, 1060, 10, dtype=np.uint16), (5, 1))  # 10 mm a pixel: one surface
+    assert not depth_edges(smooth, 10.0, 0.02).any()
+
+
+def test_support_plane_dict_is_plain() -> None:
+    plane = SupportPlane(np.array([0.0, -0.7071, -0.7071]), 1.0, 0.5)
+    assert plane.to_dict() == {"normal_camera": [0.0, -0.7071, -0.7071], "offset_m": 1.0, "inlier_frac": 0.5}
