@@ -352,18 +352,24 @@ _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 def depth_edges(depth_mm: np.ndarray, tol_mm: float, tol_frac: float) -> np.ndarray:
     """Pixels (H, W) bool with a 4-neighbour on another surface: both valid, depths differing by more
-    than ``tol_mm + tol_frac * z`` (z = the nearer of the two, mm). Invalid (0) neighbours are ignored."""
-    d = depth_mm.astype(np.int32)
-    out = np.zeros(d.shape, dtype=bool)
-    for a, b, ea, eb in (
-        (d[:, 1:], d[:, :-1], out[:, 1:], out[:, :-1]),
-        (d[1:, :], d[:-1, :], out[1:, :], out[:-1, :]),
+    than ``tol_mm + tol_frac * z`` rounded to whole mm (z = the nearer of the two, mm). Invalid (0)
+    neighbours are ignored.
+
+    In OpenCV's saturating uint16 arithmetic (the tolerance grows with depth, so the nearer pixel's
+    tolerance is the smaller of the two): ~5x faster than the same in numpy int32.
+    """
+    d = np.ascontiguousarray(depth_mm, dtype=np.uint16)
+    tol = cv2.addWeighted(d, float(tol_frac), d, 0.0, float(tol_mm), dtype=cv2.CV_16U)
+    out = np.zeros(d.shape, dtype=np.uint8)
+    for a, b, ta, tb, oa, ob in (
+        (d[:, 1:], d[:, :-1], tol[:, 1:], tol[:, :-1], out[:, 1:], out[:, :-1]),
+        (d[1:, :], d[:-1, :], tol[1:, :], tol[:-1, :], out[1:, :], out[:-1, :]),
     ):
-        near = np.minimum(a, b)
-        jump = (np.abs(a - b) > tol_mm + tol_frac * near) & (near > 0)
-        ea |= jump
-        eb |= jump
-    return out
+        jump = cv2.compare(cv2.absdiff(a, b), cv2.min(ta, tb), cv2.CMP_GT)
+        jump &= cv2.compare(cv2.min(a, b), 0, cv2.CMP_GT)
+        oa |= jump
+        ob |= jump
+    return out > 0
 
 
 def same_surface_neighbours(region: np.ndarray, pixels: np.ndarray, depth_mm: np.ndarray, tol_mm: float,

@@ -166,3 +166,20 @@ def test_depth_edges_mark_both_sides_of_a_jump_only() -> None:
 def test_support_plane_dict_is_plain() -> None:
     plane = SupportPlane(np.array([0.0, -0.7071, -0.7071]), 1.0, 0.5)
     assert plane.to_dict() == {"normal_camera": [0.0, -0.7071, -0.7071], "offset_m": 1.0, "inlier_frac": 0.5}
+
+
+def test_depth_edges_equal_a_plain_numpy_reference() -> None:
+    rng = np.random.default_rng(0)
+    depth = (1500 + rng.normal(0, 25, (40, 50))).astype(np.uint16)
+    depth[rng.random(depth.shape) < 0.1] = 0
+    depth[10:20, 10:30] -= 300
+    d = depth.astype(np.int64)
+    tol = np.round(10.0 + 0.02 * d)
+    ref = np.zeros(d.shape, bool)
+    for a, b, ta, tb, ea, eb in ((d[:, 1:], d[:, :-1], tol[:, 1:], tol[:, :-1], ref[:, 1:], ref[:, :-1]),
+                                 (d[1:], d[:-1], tol[1:], tol[:-1], ref[1:], ref[:-1])):
+        jump = (np.abs(a - b) > np.minimum(ta, tb)) & (np.minimum(a, b) > 0)
+        ea |= jump
+        eb |= jump
+    assert ref.sum() > 100
+    assert (depth_edges(depth, 10.0, 0.02) == ref).all()
