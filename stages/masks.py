@@ -529,6 +529,9 @@ class HumanMasker:
             self._height_a = support.height_coefficients(K, self.background_mm.shape)
         # frames since each pixel was last human; 255 = never / long ago
         self._age = np.full(self.background_mm.shape, 255, dtype=np.uint8)
+        # the previous frame's objects and depth (scene rule: an object stays one while it lies still)
+        self._objects_prev: np.ndarray | None = None
+        self._objects_depth_prev: np.ndarray | None = None
 
     def __call__(
         self,
@@ -600,47 +603,63 @@ class HumanMasker:
 
         Surfaces are the depth-edge-free components of the weak foreground (``weak_fg``, in front by
         a fraction of the tolerance); a surface counts only where it holds candidates (clearly in
-        front: ``cand``). Works on the candidates' bounding box grown by a margin for the weak band.
+        front: ``cand``). Per surface, in order of precedence:
+
+        * taller than ``object_max_height_m`` above the table: a person;
+        * running continuously into the grip zone (the rest of a held object), or lying mostly where
+          an object was in the previous frame at the same depth (an object dropped into a basket,
+          whose contact is hidden behind the basket wall; one half hidden by a forearm): an object;
+        * touching the exoskeleton's handles, or floating (no contact with the scene): a person;
+        * else (resting on the scene, low): an object.
+
+        Works on the candidates' bounding box grown by a margin for the weak band.
         """
         cfg = self.config
         human = np.zeros(cand.shape, dtype=bool)
         box = bbox(cand, 16)
         if box is None:
+            self._remember_objects(objects_out, depth_mm, protected)
             return human
         d, e, w_all = depth_mm[box], exo[box], weak_fg[box]
         c = w_all & ~e
-        if protected is not None:
-            c &= ~protected[box]
+        prot = None if protected is None else protected[box]
+        if prot is not None:
+            c &= ~prot
         rim = c & depth_edges(d, cfg.edge_tol_mm, cfg.edge_tol_frac)
         core = c & ~rim
         n, labels = cv2.connectedComponents(_as_u8(core), connectivity=8)
         if n <= 1:
+            self._remember_objects(objects_out, depth_mm, protected)
             return human
-        area = np.bincount(labels[core & cand[box]], minlength=n)  # pixels clearly in front
-        contact = np.bincount(labels[scene_contact(core, (d > 0) & ~w_all & ~e)], minlength=n)
+
+        def count(px: np.ndarray) -> np.ndarray:
+            return np.bincount(labels[px], minlength=n)
+
+        area = count(core & cand[box])  # pixels clearly in front
+        contact = count(scene_contact(core, (d > 0) & ~w_all & ~e))
         person = contact < cfg.min_contact_px  # floats in front of the scene: nothing holds it up
-        person |= np.bincount(labels[core & seeds[box]], minlength=n) > 0  # at the exoskeleton's handles
+        person |= count(core & seeds[box]) > 0  # at the exoskeleton's handles
+        held = np.zeros(n, dtype=bool)
+        if prot is not None and prot.any():
+            held = count(scene_contact(core, prot)) > 0
+        remembered = np.zeros(n, dtype=bool)
+        if self._objects_prev is not None:
+            prev, prev_d = self._objects_prev[box], self._objects_depth_prev[box].astype(np.int32)
+            di = d.astype(np.int32)
+            same = core & prev & (np.abs(di - prev_d) <= cfg.edge_tol_mm + cfg.edge_tol_frac * di)
+            remembered = 2 * count(same) >= np.bincount(labels.ravel(), minlength=n)
+        person &= ~(held | remembered)
         tall = np.zeros(n, dtype=bool)
+        too_tall = np.zeros(n, dtype=bool)
         if self._height_a is not None and self.support is not None:
             # height above the table (m) = depth * a + offset, on the surfaces' pixels only
             sel = np.flatnonzero(core)
             height_m = d.ravel()[sel] * (np.float32(1e-3) * self._height_a[box].ravel()[sel])
             height_m += np.float32(self.support.offset_m)
             lab = labels.ravel()[sel]
-            person[lab[height_m > cfg.object_max_height_m]] = True
+            too_tall[lab[height_m > cfg.object_max_height_m]] = True
             tall[lab[height_m > cfg.uncertain_height_frac * cfg.object_max_height_m]] = True
-        small = area < cfg.min_component_px  # sensor speckle or background noise: neither person nor object
-        person &= ~small
-        person[0] = small[0] = False
-        if small.any():
-            # ... unless it lies against a person or the exoskeleton: a pocket of hand between two links
-            near = dilate(person[labels] | e, max(cfg.bridge_px, 1))
-            pocket = small & (area > 0) & (np.bincount(labels[core & near], minlength=n) > 0)
-            pocket[0] = False
-            person |= pocket
-            small &= ~pocket
-        kept = ~person & ~small
-        kept[0] = False
+        person |= too_tall
         h_img, w_img = cand.shape
         border = np.zeros(n, dtype=bool)  # components touching the image border (a hand could enter there)
         rs, cs = box
@@ -652,6 +671,20 @@ class HumanMasker:
             border[labels[:, 0]] = True
         if cs.stop == w_img:
             border[labels[:, -1]] = True
+        small = area < cfg.min_component_px  # sensor speckle or background noise: neither person nor object
+        person &= ~small
+        person[0] = small[0] = False
+        if small.any():
+            # ... unless it lies against a person or the exoskeleton (a pocket of hand between two links),
+            # or floats at the image border (a fingertip entering the picture)
+            near = dilate(person[labels] | e, max(cfg.bridge_px, 1))
+            pocket = small & (area > 0) & ((count(core & near) > 0) | (border & (contact < cfg.min_contact_px)))
+            pocket &= ~(held | remembered)
+            pocket[0] = False
+            person |= pocket
+            small &= ~pocket
+        kept = ~person & (~small | held | remembered)  # a remembered object stays one, however little shows
+        kept[0] = False
         barely = contact < 4 * cfg.min_contact_px
         people = person[labels]
         kept_px = kept[labels]
@@ -666,9 +699,20 @@ class HumanMasker:
             people |= dilate(people, cfg.bridge_px) & (d == 0) & ~e
         human[box] = people
         objects_out[box] = kept_px
-        unsure = (kept & (border | tall | barely))[labels]
+        unsure = (kept & (border | tall | barely | (remembered & (contact < cfg.min_contact_px))))[labels]
         uncertain_out[box] = kept_px & dilate(unsure, 1) if unsure.any() else unsure
+        self._remember_objects(objects_out, depth_mm, protected)
         return human
+
+    def _remember_objects(self, objects: np.ndarray, depth_mm: np.ndarray, protected: np.ndarray | None) -> None:
+        """Keep this frame's objects (kept surfaces and the grip zone) and their depth for the next frame."""
+        if self._objects_prev is None:
+            self._objects_prev = np.zeros(objects.shape, dtype=bool)
+            self._objects_depth_prev = np.zeros(objects.shape, dtype=np.uint16)
+        np.copyto(self._objects_prev, objects)
+        if protected is not None:
+            self._objects_prev |= protected
+        np.copyto(self._objects_depth_prev, depth_mm)
 
 
 # ----------------------------------------------------------------------------------------------
