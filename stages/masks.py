@@ -350,6 +350,29 @@ def median_nonzero(stack_mm: np.ndarray) -> np.ndarray:
 _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
+def _closer_in_colour(rgb: np.ndarray, pixels: np.ndarray, region_a: np.ndarray, region_b: np.ndarray,
+                      window_px: int) -> np.ndarray:
+    """``pixels`` whose colour is nearer the mean colour of ``region_a`` than of ``region_b`` around
+    them (box window ``window_px`` wide). Works on the pixels' bounding box only."""
+    out = np.zeros(pixels.shape, dtype=bool)
+    box = bbox(pixels, window_px)
+    if box is None:
+        return out
+    img = rgb[box].astype(np.float32)
+    k = (window_px, window_px)
+    means = []
+    for region in (region_a[box], region_b[box]):
+        w = region.astype(np.float32)
+        total = cv2.blur(img * w[..., None], k)
+        count = cv2.blur(w, k)[..., None]
+        means.append(np.where(count > 0, total / np.maximum(count, 1e-6), np.inf))
+    p = pixels[box]
+    dist_a = np.sum((img - means[0]) ** 2, axis=-1)
+    dist_b = np.sum((img - means[1]) ** 2, axis=-1)
+    out[box] = p & (dist_a < dist_b)
+    return out
+
+
 def depth_edges(depth_mm: np.ndarray, tol_mm: float, tol_frac: float) -> np.ndarray:
     """Pixels (H, W) bool with a 4-neighbour on another surface: both valid, depths differing by more
     than ``tol_mm + tol_frac * z`` rounded to whole mm (z = the nearer of the two, mm). Invalid (0)
@@ -569,7 +592,7 @@ class HumanMasker:
         uncertain = np.zeros(cand.shape, dtype=bool)
         if cfg.scene_rule:
             weak = _fg(depth_mm, self._fg_weak_limit)
-            connected = self._scene_people(depth_mm, weak, exo, protected, cand, seeds, objects, uncertain)
+            connected = self._scene_people(depth_mm, weak, exo, protected, cand, seeds, objects, uncertain, rgb)
         elif cfg.bridge_px > 0:
             # connect across thin gaps (invalid-depth lines at depth steps), then keep only pixels that
             # are foreground or have no reading: the bridge itself is not evidence of a human
@@ -597,8 +620,8 @@ class HumanMasker:
         return MaskResult(human=hands | exo, exo=exo, hands=hands & ~exo, uncertain=uncertain)
 
     def _scene_people(self, depth_mm: np.ndarray, weak_fg: np.ndarray, exo: np.ndarray, protected: np.ndarray | None,
-                      cand: np.ndarray, seeds: np.ndarray, objects_out: np.ndarray, uncertain_out: np.ndarray
-                      ) -> np.ndarray:
+                      cand: np.ndarray, seeds: np.ndarray, objects_out: np.ndarray, uncertain_out: np.ndarray,
+                      rgb: np.ndarray | None = None) -> np.ndarray:
         """The human pixels by the scene rule; fills the kept objects and the uncertain ones.
 
         Surfaces are the depth-edge-free components of the weak foreground (``weak_fg``, in front by
@@ -695,8 +718,19 @@ class HumanMasker:
         # what is left of the rim (a grazing face a pixel wide) next to a person goes with the person
         people |= rim & ~kept_px & dilate(people, 1)
         if cfg.bridge_px > 0:
-            # depth holes inside and along a person (stereo shadows, grazing rims) are the person too
-            people |= dilate(people, cfg.bridge_px) & (d == 0) & ~e
+            # depth holes inside and along a person (stereo shadows, grazing rims) are the person too,
+            # except where they border an object: a stereo shadow falls on the surface *behind* the
+            # near edge, so the holes between a forearm and the object it hides may be that object;
+            # there the colour decides (the hole looks like the object or like the person beside it)
+            holes = dilate(people, cfg.bridge_px) & (d == 0) & ~e
+            objects_near = kept_px if prot is None else kept_px | prot
+            if rgb is not None and holes.any() and objects_near.any():
+                shared = holes & dilate(objects_near, cfg.bridge_px)
+                if shared.any():
+                    to_object = _closer_in_colour(rgb[box], shared, objects_near, people, 2 * cfg.bridge_px + 1)
+                    holes &= ~to_object
+                    kept_px |= to_object
+            people |= holes
         human[box] = people
         objects_out[box] = kept_px
         unsure = (kept & (border | tall | barely | (remembered & (contact < cfg.min_contact_px))))[labels]

@@ -1,0 +1,108 @@
+"""The image adaptor on the hard sample (``python -m sample --hard --short``), case by case, against its truth.
+
+Each case of the sample has a test that fails if that case's human pixels survive the mask, or its
+object is erased: a hand entering at the border with its exoskeleton out of frame, a torso and head
+at the corner, a loose sleeve beyond the exoskeleton, the operator's arms (skin and cloth close to
+the table and wall colours), a held object crossing a forearm, an object pushed to the image border.
+The masks are the ones the chain hands the inpainter (``VisualEpisode.human_mask``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
+
+# share of a human case's true pixels the mask may leave (the contact band of a surface touching the
+# scene and 1-px rims are ambiguous in depth); measured on this sample: at most ~0.003 (sleeve)
+HUMAN_LEFT_MAX = 0.005
+# share of a case's true object pixels the mask may take: the rim a forearm's dilation and stereo
+# shadow take from a partly hidden toy. The held toy shows only as a sliver ~10 px wide beside the
+# forearm that hides the rest of it, and that 1-2 px boundary (blurred, flying depth) is ~20 % of
+# it (measured 19 %); an erased held object would be ~100 %
+OBJECT_MASKED_MAX = {"toy": 0.05, "held": 0.3, "pushed": 0.01}
+
+
+@pytest.fixture(scope="module")
+def hard_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """The short hard sample, adapted in process: per episode the masks and the aligned truth."""
+    from fidelity.evaluate import align_monotone, ground_truth_files
+    from sample.generate import generate_sample
+    from schemas.calibration import load_calibration
+    from schemas.config import DatasetPaths, load_dataset_config
+    from stages.depth_adapt import reference_scene
+    from stages.ingest import ingest_episode, read_reference, robot_joint_lower_rad, scan_episodes
+    from stages.visual import VisualConfig, visual_episode
+
+    root = Path(tmp_path_factory.mktemp("hard_sample"))
+    generate_sample(root, seed=0, short=True, hard=True)
+    paths = DatasetPaths(root)
+    config = load_dataset_config(paths.dataset_yaml)
+    calibration = load_calibration(paths.calibration_yaml)
+    depth, rgb = read_reference(paths.reference_mcap, with_color=True)
+    reference = reference_scene(depth, rgb)
+    spans = [s for f in paths.recordings() for s in scan_episodes(f)]
+    info = __import__("json").loads((paths.ground_truth_dir / "info.json").read_text())
+    episodes = []
+    for span, gt_file in zip(spans, ground_truth_files(root), strict=True):
+        ep = ingest_episode(span, config, calibration, robot_joint_lower_rad(config))
+        gt = np.load(gt_file)
+        joints = np.concatenate([np.concatenate([ep.joints_rad[a], ep.gripper_width_m[a][:, None]], axis=1)
+                                 for a in config.arm_names], axis=1)
+        frames = align_monotone(joints, gt["joints"].astype(np.float64))
+        vis = visual_episode(ep, config, calibration, reference, VisualConfig())
+        episodes.append({"mask": vis.human_mask, "uncertain": vis.uncertain_mask,
+                         "human_case": gt["human_case"][frames], "object_case": gt["object_case"][frames]})
+    return {"episodes": episodes, "human_cases": info["human_cases"], "object_cases": info["object_cases"]}
+
+
+def _human_left(run: dict, case: str) -> tuple[float, int]:
+    code = run["human_cases"][case]
+    left = total = 0
+    for ep in run["episodes"]:
+        sel = ep["human_case"] == code
+        total += int(sel.sum())
+        left += int((sel & ~ep["mask"]).sum())
+    return left / max(total, 1), total
+
+
+def _object_masked(run: dict, case: str) -> tuple[float, int]:
+    code = run["object_cases"][case]
+    masked = total = 0
+    for ep in run["episodes"]:
+        sel = ep["object_case"] == code
+        total += int(sel.sum())
+        masked += int((sel & ep["mask"]).sum())
+    return masked / max(total, 1), total
+
+
+@pytest.mark.parametrize("case", ["border_hand", "torso_head", "loose_sleeve", "exo_arm"])
+def test_every_human_case_is_removed(hard_run: dict, case: str) -> None:
+    left, total = _human_left(hard_run, case)
+    assert total > 10_000, f"the sample has too few {case} pixels to test"
+    assert left <= HUMAN_LEFT_MAX, f"{case}: {left:.4%} of {total} true human pixels left unmasked"
+
+
+@pytest.mark.parametrize("case", ["toy", "held", "pushed"])
+def test_every_object_case_is_kept(hard_run: dict, case: str) -> None:
+    masked, total = _object_masked(hard_run, case)
+    assert total > 1_000, f"the sample has too few {case} pixels to test"
+    assert masked <= OBJECT_MASKED_MAX[case], f"{case}: {masked:.2%} of {total} true object pixels masked"
+
+
+def test_pushed_object_at_the_border_is_reported_unsure(hard_run: dict) -> None:
+    """The pushed box rests against the image border, where an entering hand would look alike: the
+    adaptor keeps it and says it is unsure (so a user without ground truth can check it)."""
+    code = hard_run["object_cases"]["pushed"]
+    flagged = total = 0
+    for ep in hard_run["episodes"]:
+        sel = ep["object_case"] == code
+        at_border = sel[:, -1, :].any(axis=1) | sel[:, :, 0].any(axis=1) | sel[:, :, -1].any(axis=1)
+        sel = sel & at_border[:, None, None]
+        total += int(sel.sum())
+        flagged += int((sel & ep["uncertain"]).sum())
+    assert total > 0
+    assert flagged / total > 0.5
