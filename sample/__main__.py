@@ -1,4 +1,4 @@
-"""``python -m sample --out DIR [--seed 0] [--episodes 3] [--short] [--mode recorded|teleop]``."""
+"""``python -m sample --out DIR [--seed 0] [--episodes 3] [--short] [--mode recorded|teleop] [--hard]``."""
 
 from __future__ import annotations
 
@@ -19,9 +19,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="recorded: exoskeleton MCAP session (default); teleop: robot-domain LeRobot dataset")
     parser.add_argument("--ideal-encoders", action="store_true",
                         help="continuous encoder readings (no 12-bit ticks): for accuracy tests")
+    parser.add_argument("--hard", action="store_true",
+                        help="hard cases: a hand from the border, torso and head, loose sleeves, a pushed box, "
+                             "scene-like skin and cloth colours, blur and flying depth pixels (see sample.hard)")
     args = parser.parse_args(argv)
     summary = generate_sample(args.out, seed=args.seed, n_episodes=args.episodes, short=args.short, mode=args.mode,
-                              ideal_encoders=args.ideal_encoders)
+                              ideal_encoders=args.ideal_encoders, hard=args.hard)
     for ep in summary.episodes:
         print(f"episode {ep['index']}: {ep['source']}, {ep['frames']} frames, {ep['duration_s']} s, "
               f"task {ep['task']!r}")

@@ -11,6 +11,10 @@ colour and 16UC1 depth (file 0), JSON with raw rgb8 and 32FC1 depth (file 1), CD
 JSON with PNG; the reference is JSON with bgr8 and 16UC1. Everything is drawn from seeded
 generators keyed by purpose (scene, calibration, episode k, file k, frame k), so one seed gives
 the same bytes on every run.
+
+``hard=True`` (``--hard``) adds the cases of :mod:`sample.hard` (border hand, torso and head, loose
+sleeves, a pushed box, scene-like colours) and :data:`sensors.HARD_SENSOR`; the default sample's
+recordings are unchanged by it, its ground truth gains only the per-pixel case keys.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import cv2
 import numpy as np
 
 from kinematics.chain import ArmKinematics
@@ -29,10 +34,11 @@ from kinematics.descriptions import resolve_urdf
 from kinematics.descriptions.build import TCP_Z_M
 from kinematics.mapping import rotation_to_6d
 from sample import encoders, human, sensors, timing
+from sample import hard as hard_cases
 from sample.ik import FastArmFk
 from sample.io import save_npz, write_yaml
 from sample.motion import EpisodePlan, min_jerk, plan_episode
-from sample.render_frames import SampleRenderer
+from sample.render_frames import DomainFrame, SampleRenderer
 from sample.scene import TASK_TEXT, Scene, build_scene
 from schemas.calibration import ArmCalibration, Calibration
 from schemas.mcap_writer import RecordingWriter
@@ -60,7 +66,10 @@ IMAGE_LATENCY_NS = 9_000_000
 JOINT_LATENCY_NS = 1_200_000
 
 # Purposes of the seeded generators (the second entry of each seed sequence).
-_RNG_SCENE, _RNG_CALIB, _RNG_EPISODE, _RNG_FILE, _RNG_FRAME, _RNG_REFERENCE = range(6)
+_RNG_SCENE, _RNG_CALIB, _RNG_EPISODE, _RNG_FILE, _RNG_FRAME, _RNG_REFERENCE, _RNG_HARD = range(7)
+
+HELD_NEAR_PX = 2
+"""A held object "meets" a person in the picture when their pixels are within this distance."""
 
 
 @dataclass(frozen=True)
@@ -90,6 +99,7 @@ class EpisodeSlot:
     plan: EpisodePlan
     start_s: float
     task: str  # the episode's effective task text
+    hard: hard_cases.HardEpisode | None = None  # the hard cases' motions (``--hard`` only)
 
     @property
     def end_s(self) -> float:
@@ -163,8 +173,13 @@ def dataset_yaml(arms: list[str], task: str = TASK_TEXT, exoskeleton_urdf: str =
     }
 
 
-def plan_files(scene: Scene, fks: dict[str, FastArmFk], seed: int, n_episodes: int, short: bool) -> list[FilePlan]:
-    """Episodes and their files: file 0 holds episodes 0 and 1 between markers, every other file one episode."""
+def plan_files(scene: Scene, fks: dict[str, FastArmFk], seed: int, n_episodes: int, short: bool,
+               hard: bool = False) -> list[FilePlan]:
+    """Episodes and their files: file 0 holds episodes 0 and 1 between markers, every other file one episode.
+
+    ``hard``: each episode also gets its hard cases' motions (from their own generator, so the
+    episodes' timing and arm motions are those of the default sample).
+    """
     groups: list[list[int]] = [[0, 1]] if n_episodes >= 2 else [[0]]
     groups += [[k] for k in range(len(groups[0]), n_episodes)]
     lo, hi = SHORT_EPISODE_S if short else EPISODE_S
@@ -181,7 +196,8 @@ def plan_files(scene: Scene, fks: dict[str, FastArmFk], seed: int, n_episodes: i
             plan = plan_episode(scene, fks, float(erng.uniform(lo, hi)), short, erng)
             left, right = (_pretty(plan.grasped[a]) for a in ("left", "right"))
             task = f"put the {left} and the {right} into the basket" if markers else TASK_TEXT
-            slots.append(EpisodeSlot(index=k, plan=plan, start_s=t, task=task))
+            hard_ep = hard_cases.plan_hard_episode(scene, plan.duration_s, _rng(seed, _RNG_HARD, k)) if hard else None
+            slots.append(EpisodeSlot(index=k, plan=plan, start_s=t, task=task, hard=hard_ep))
             t = slots[-1].end_s + (frng.uniform(1.0, 1.4) if markers else 0.0)
         camera_start = ENCODER_LEAD_S
         camera_end = slots[-1].end_s + (frng.uniform(0.3, 0.6) if markers else 0.0)
@@ -216,10 +232,22 @@ def active_slot(fp: FilePlan, t_s: float) -> EpisodeSlot:
     return fp.slots[-1]
 
 
+def held_objects(slot: EpisodeSlot, t_s: float) -> set[str]:
+    """Names of the toys in a gripper at file time ``t_s`` (between its grasp and its release)."""
+    tau = t_s - slot.start_s
+    return {m.object_name for m in slot.plan.arms.values() if m.grasp_t_s is not None and tau >= m.grasp_t_s
+            and (m.release_t_s is None or tau < m.release_t_s)}
+
+
 def object_poses(scene: Scene, slot: EpisodeSlot, fks: dict[str, FastArmFk], t_s: float) -> dict[str, np.ndarray]:
-    """World poses of the toys at file time ``t_s``: at rest, carried by a gripper, or dropped in the basket."""
+    """World poses of the toys at file time ``t_s``: at rest, carried by a gripper, or dropped in the basket.
+
+    In the hard sample the pushed box follows its scripted path (the same in both domains).
+    """
     poses = {o.name: o.T_world_object for o in scene.objects}
     tau = t_s - slot.start_s
+    if slot.hard is not None:
+        poses[hard_cases.PUSHED_NAME] = hard_cases.pushed_pose(slot.hard, tau)
     for arm, motion in slot.plan.arms.items():
         if motion.grasp_t_s is None or tau < motion.grasp_t_s:
             continue
@@ -278,9 +306,18 @@ class _GtAccumulator:
     robot_depth_mm: list[np.ndarray] = field(default_factory=list)
     robot_mask: list[np.ndarray] = field(default_factory=list)
     human_mask: list[np.ndarray] = field(default_factory=list)
+    human_case: list[np.ndarray] = field(default_factory=list)
+    object_case: list[np.ndarray] = field(default_factory=list)
+    recorded_rgb: list[np.ndarray] = field(default_factory=list)
+    held_near_human: int = 0  # frames whose held-object pixels are within HELD_NEAR_PX of human pixels
+    held_near_arm: int = 0  # ... of the operator's arms' pixels (skin, sleeves; not the exoskeleton)
+    held_gap_m: list[float] = field(default_factory=list)  # per such frame: depth gap across the meeting
 
     def save(self, path: Path) -> dict:
+        """Write the episode's ``.npz``; returns its ``info.json`` summary (with per-case pixel counts)."""
         n = len(self.stamps)
+        human_case = np.stack(self.human_case)
+        object_case = np.stack(self.object_case)
         save_npz(path, {
             "stamps_ns": np.asarray(self.stamps, dtype=np.int64),
             "state": np.asarray(self.state, dtype=np.float32).reshape(n, -1),
@@ -289,20 +326,66 @@ class _GtAccumulator:
             "robot_depth_mm": np.stack(self.robot_depth_mm),
             "robot_mask": np.stack(self.robot_mask),
             "human_mask": np.stack(self.human_mask),
+            "human_case": human_case,
+            "object_case": object_case,
+            "object_mask": object_case > 0,
+            "recorded_rgb": np.stack(self.recorded_rgb),
             "task": np.array(self.slot.task),
             "source": np.array(self.label),
         })
         return {"index": self.slot.index, "file": path.name, "source": self.label, "task": self.slot.task,
-                "frames": n, "duration_s": round((self.stamps[-1] - self.stamps[0]) / 1e9, 3)}
+                "frames": n, "duration_s": round((self.stamps[-1] - self.stamps[0]) / 1e9, 3),
+                "human_case_pixels": _case_counts(human_case, hard_cases.HUMAN_CASES),
+                "object_case_pixels": _case_counts(object_case, hard_cases.OBJECT_CASES),
+                "held_near_human_frames": self.held_near_human, "held_near_arm_frames": self.held_near_arm,
+                "held_near_depth_gap_m": (round(float(np.median(self.held_gap_m)), 4) if self.held_gap_m
+                                          else None)}
+
+
+def _case_counts(case: np.ndarray, legend: dict[str, int]) -> dict[str, dict[str, int]]:
+    """Per case: pixels summed over the episode's frames, and the number of frames it appears in."""
+    flat = case.reshape(len(case), -1)
+    per_frame = np.stack([np.count_nonzero(flat == code, axis=1) for code in legend.values()])
+    return {name: {"pixels": int(per_frame[j].sum()), "frames": int(np.count_nonzero(per_frame[j]))}
+            for j, name in enumerate(legend)}
+
+
+_NEAR_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * HELD_NEAR_PX + 1, 2 * HELD_NEAR_PX + 1))
+
+
+def held_meeting(held: np.ndarray, human_mask: np.ndarray, arm: np.ndarray,
+                 depth_m: np.ndarray) -> tuple[bool, bool, float | None]:
+    """Whether held-object pixels lie within ``HELD_NEAR_PX`` of human / of the operator's arm pixels.
+
+    Also the median depth gap (m) between those arm pixels and the nearest held-object depth
+    around them: a gap of centimetres means the two only meet in the picture, not in 3-D.
+    """
+    if not held.any():
+        return False, False, None
+    near = cv2.dilate(held.view(np.uint8), _NEAR_KERNEL).view(bool)
+    near_human, near_arm = near & human_mask, near & arm
+    gap = None
+    if near_arm.any():
+        held_z = cv2.erode(np.where(held, depth_m, np.float32(1e3)).astype(np.float32), _NEAR_KERNEL)
+        gap = float(np.median(np.abs(held_z[near_arm] - depth_m[near_arm])))
+    return bool(near_human.any()), bool(near_arm.any()), gap
 
 
 class SampleGenerator:
     """Holds the session (scene, kinematics, calibration, renderers) and writes its files."""
 
-    def __init__(self, seed: int = 0, quantize_encoders: bool = True) -> None:
+    def __init__(self, seed: int = 0, quantize_encoders: bool = True, hard: bool = False) -> None:
         self.seed = seed
         self.quantize_encoders = quantize_encoders  # False: ideal (continuous) encoders, for accuracy tests
+        self.hard = hard
+        self.sensor = sensors.HARD_SENSOR if hard else sensors.DEFAULT_SENSOR
+        self.torso_phase = 0.0  # breathing phase of the hard sample's torso
         self.scene = build_scene(_rng(seed, _RNG_SCENE))
+        if hard:
+            # Its own generator: the default scene's draws (and so its layout) stay as they are.
+            hrng = _rng(seed, _RNG_HARD)
+            self.scene = hard_cases.with_pushed_object(self.scene, hrng)
+            self.torso_phase = float(hrng.uniform(0.0, 2 * np.pi))
         self.robot_urdf = str(resolve_urdf(ROBOT_URDF))
         self.exo_urdf = str(resolve_urdf(EXO_URDF))
         self.arms = self.scene.arms
@@ -310,7 +393,7 @@ class SampleGenerator:
         self.fks = {arm: fk for arm in self.arms}
         self.kin = ArmKinematics(self.robot_urdf, ARM_JOINTS, tcp_link=TCP_LINK, tcp_offset_m=TCP_OFFSET_M)
         self.calibration: Calibration | None = None
-        self.renderer = SampleRenderer(self.scene, self.robot_urdf, self.exo_urdf)
+        self.renderer = SampleRenderer(self.scene, self.robot_urdf, self.exo_urdf, hard=hard)
         self.noise = sensors.NoisePool(_rng(seed, _RNG_FRAME))
 
     def calibrate(self, files: list[FilePlan]) -> Calibration:
@@ -421,17 +504,24 @@ class SampleGenerator:
         lp = {arm: {name: T[i] for name, T in links[arm].items()} for arm in self.arms}
         hp = {arm: {name: T[0] for name, T in human.human_arm_poses(
             arm, (self.scene.T_world_base[arm] @ links[arm]["link7"][i])[None]).items()} for arm in self.arms}
+        extra = None
+        if slot.hard is not None:
+            forearms = {arm: hp[arm][f"{arm}_forearm"] for arm in self.arms}
+            extra = hard_cases.human_poses(self.scene, slot.hard, t - slot.start_s, t, forearms, self.torso_phase)
         in_spans = [k for k, (_, start_ns, stop_ns) in enumerate(spans) if start_ns <= cam_ns[i] <= stop_ns]
         # The robot-domain render runs in a second thread while this one renders and degrades the
         # recorded frame (the renderer is thread-safe; ray casting and numpy release the GIL).
         robot_job = render_pool.submit(self.renderer.render_robot, objs, lp) if in_spans else None
-        rec = self.renderer.render_recorded(objs, lp, hp)
+        rec = self.renderer.render_recorded(objs, lp, hp, extra)
         nrng = _rng(self.seed, _RNG_FRAME, fp.index, i)
-        rgb = sensors.add_rgb_noise(rec.rgb, self.noise, nrng)
-        depth = sensors.add_depth_noise(rec.depth_m, rec.normal_camera, self.scene.intrinsics.K, self.noise, nrng)
+        rgb, depth = sensors.degrade(rec.rgb, rec.depth_m, rec.normal_camera, self.scene.intrinsics.K, self.noise,
+                                     nrng, self.sensor)
         writer.frame(int(cam_ns[i]), rgb, depth)
         if robot_job is not None:
             robot = robot_job.result()
+            object_case = self.object_case(rec, robot, held_objects(slot, t))
+            held = object_case == hard_cases.OBJECT_CASES["held"]
+            meets = held_meeting(held, rec.human_mask, self.renderer.arm_mask(rec.part_id), rec.depth_m)
             for k in in_spans:
                 acc = accs[k]
                 state, joints = self.state_rows(truth, i)
@@ -442,6 +532,22 @@ class SampleGenerator:
                 acc.robot_depth_mm.append(sensors.depth_to_16uc1(robot.depth_m))
                 acc.robot_mask.append(robot.robot_mask)
                 acc.human_mask.append(rec.human_mask)
+                acc.human_case.append(rec.human_case)
+                acc.object_case.append(object_case)
+                acc.recorded_rgb.append(rec.rgb)
+                acc.held_near_human += meets[0]
+                acc.held_near_arm += meets[1]
+                if meets[2] is not None:
+                    acc.held_gap_m.append(meets[2])
+
+    def object_case(self, rec: DomainFrame, robot: DomainFrame, held: set[str]) -> np.ndarray:
+        """(H, W) uint8 ``OBJECT_CASES`` codes of the objects seen in both the recorded and the robot frame."""
+        codes = np.array([hard_cases.OBJECT_CASES["pushed" if o.name == hard_cases.PUSHED_NAME else
+                                                  "held" if o.name in held else "toy"]
+                          for o in self.scene.objects], np.uint8)
+        seen = self.renderer.object_index(rec.part_id)
+        same = (seen >= 0) & (seen == self.renderer.object_index(robot.part_id))
+        return np.where(same, codes[np.maximum(seen, 0)], np.uint8(0)).astype(np.uint8)
 
     def write_reference(self, path: Path) -> None:
         """The empty workspace (toys at rest; no operator, no exoskeleton, no robot), a few frames."""
@@ -454,22 +560,23 @@ class SampleGenerator:
         try:
             for i, stamp in enumerate(stamps):
                 nrng = _rng(self.seed, _RNG_REFERENCE, i)
-                rgb = sensors.add_rgb_noise(clean.rgb, self.noise, nrng)
-                depth = sensors.add_depth_noise(clean.depth_m, clean.normal_camera, self.scene.intrinsics.K,
-                                                self.noise, nrng)
+                rgb, depth = sensors.degrade(clean.rgb, clean.depth_m, clean.normal_camera, self.scene.intrinsics.K,
+                                             self.noise, nrng, self.sensor)
                 writer.frame(int(stamp), rgb, depth)
         finally:
             writer.close()
 
 
 def generate_sample(out_dir: str | Path, seed: int = 0, n_episodes: int | None = None, short: bool = False,
-                    mode: Literal["recorded", "teleop"] = "recorded", ideal_encoders: bool = False) -> SampleSummary:
+                    mode: Literal["recorded", "teleop"] = "recorded", ideal_encoders: bool = False,
+                    hard: bool = False) -> SampleSummary:
     """Write the sample dataset folder (and ``ground_truth/``) to ``out_dir``; returns what was written.
 
     ``short``: episodes of ~3 s that pick and lift only (for tests); ``n_episodes`` defaults to 3
     (2 when short). ``mode="teleop"`` writes the same tasks in the robot domain as a LeRobot dataset.
     ``ideal_encoders``: readings not rounded to the rig's 12-bit ticks (everything else unchanged), so
-    the pipeline's own accuracy can be tested below the quantisation bound.
+    the pipeline's own accuracy can be tested below the quantisation bound. ``hard``: the hard
+    cases of :mod:`sample.hard` and :data:`sensors.HARD_SENSOR` (in both modes).
     """
     t_start = time.perf_counter()
     out = Path(out_dir)
@@ -479,9 +586,9 @@ def generate_sample(out_dir: str | Path, seed: int = 0, n_episodes: int | None =
     if mode == "teleop":
         from sample.teleop import generate_teleop
 
-        return generate_teleop(out, seed=seed, n_episodes=n, short=short)
-    gen = SampleGenerator(seed, quantize_encoders=not ideal_encoders)
-    files = plan_files(gen.scene, gen.fks, seed, n, short)
+        return generate_teleop(out, seed=seed, n_episodes=n, short=short, hard=hard)
+    gen = SampleGenerator(seed, quantize_encoders=not ideal_encoders, hard=hard)
+    files = plan_files(gen.scene, gen.fks, seed, n, short, hard=hard)
     gen.calibrate(files)
     (out / "recordings").mkdir(parents=True, exist_ok=True)
     gt_dir = out / "ground_truth"
@@ -489,8 +596,9 @@ def generate_sample(out_dir: str | Path, seed: int = 0, n_episodes: int | None =
     for stale in [*(out / "recordings").glob("*.mcap"), *gt_dir.glob("episode_*.npz")]:
         stale.unlink()
 
+    kind = "hard sample" if hard else "sample"
     write_yaml(out / "dataset.yaml", dataset_yaml(gen.arms),
-               header=f"AirExo-2 sample session (python -m sample, seed {seed}): synthetic, with ground truth.")
+               header=f"AirExo-2 {kind} session (python -m sample, seed {seed}): synthetic, with ground truth.")
     calib_header = "True calibration of the sample session (camera intrinsics, T_camera_base, encoders)."
     write_yaml(out / "calibration.yaml", pipeline_calibration(gen.calibration).to_dict(),
                header="Calibration the pipeline uses (for now identical to ground_truth/calibration.yaml).")
@@ -506,7 +614,8 @@ def generate_sample(out_dir: str | Path, seed: int = 0, n_episodes: int | None =
             summary.recordings.append(path)
     summary.episodes = sorted((f.result() for f in futures), key=lambda e: e["index"])
     info = {
-        "seed": seed, "short": short,
+        "seed": seed, "short": short, "hard": hard,
+        "human_cases": hard_cases.HUMAN_CASES, "object_cases": hard_cases.OBJECT_CASES,
         "episodes": summary.episodes,
         "recordings": {fp.name: {"encoding": fp.variant.encoding, "color": fp.variant.color,
                                  "depth": fp.variant.depth, "episode_markers": fp.markers,
@@ -520,7 +629,24 @@ def generate_sample(out_dir: str | Path, seed: int = 0, n_episodes: int | None =
             "robot_rgb": "robot domain (builtin:rizon4 instead of operator and exoskeleton), noise-free render",
             "robot_depth_mm": "robot domain z-depth, noise-free, millimetres (0 = nothing)",
             "robot_mask": "visible robot pixels (after occlusion by the scene)",
-            "human_mask": "operator + exoskeleton pixels of the recorded frame (noise-free render)",
+            "human_mask": "operator + exoskeleton pixels of the recorded frame (noise-free render); "
+                          "== human_case > 0",
+            "human_case": "uint8 per pixel of the recorded frame: human_cases code of the person/part seen "
+                          "(exo_arm = operator's hands, forearms, upper arms and the exoskeleton itself; "
+                          "border_hand = a second person's arm from the right edge; torso_head = operator's "
+                          "torso and head in the bottom-left corner; loose_sleeve = cuffs hanging off the "
+                          "forearms), 0 = not human",
+            "object_case": "uint8 per pixel: object_cases code (toy; held = in a gripper now; pushed = the box "
+                           "sliding to the bottom edge) of object pixels seen in BOTH the robot-domain frame and "
+                           "the recorded frame (the same object; not hidden by robot, person or exoskeleton)",
+            "object_mask": "object_case > 0",
+            "recorded_rgb": "the recorded (human-domain) frame as rendered, before the sensor model (no blur, "
+                            "no noise, no JPEG)",
+            "per_episode": "episodes[k].human_case_pixels / object_case_pixels: pixels summed over frames and "
+                           f"frames present; held_near_*_frames: frames with held-object pixels within {HELD_NEAR_PX} "
+                           "px of human pixels (any case, exoskeleton included) / of the operator's arms (hands, "
+                           "forearms, upper arms, loose sleeves); held_near_depth_gap_m: median depth gap "
+                           "between the two there (m; separated in 3-D)",
         },
         "sensor_model": {
             "camera_rate_hz": timing.CAMERA_RATE_HZ, "camera_jitter_s": timing.CAMERA_JITTER_S,
@@ -530,6 +656,7 @@ def generate_sample(out_dir: str | Path, seed: int = 0, n_episodes: int | None =
             "jpeg_quality": sensors.JPEG_QUALITY,
             "depth_noise_std_m": f"{sensors.DEPTH_NOISE_PER_M2} * z^2",
             "depth_holes": "discontinuities (+ stereo shadow), grazing angles, dropouts, out of range",
+            **gen.sensor.describe(),
         },
     }
     (gt_dir / "info.json").write_text(json.dumps(info, indent=2) + "\n")

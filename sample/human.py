@@ -48,12 +48,17 @@ class HumanPart:
     color_rgb: tuple[float, float, float]
 
 
-def human_arm_parts(arm: str) -> list[HumanPart]:
-    """The meshes of one operator arm (hand, forearm, upper arm), named ``<arm>_hand`` etc."""
+def human_arm_parts(arm: str, hand_rgb: tuple[float, float, float] = HAND_RGB,
+                    skin_rgb: tuple[float, float, float] = SKIN_RGB,
+                    sleeve_rgb: tuple[float, float, float] = SLEEVE_RGB) -> list[HumanPart]:
+    """The meshes of one operator arm (hand, forearm, upper arm), named ``<arm>_hand`` etc.
+
+    The colours default to the sample's; ``--hard`` passes colours close to the table's and the wall's.
+    """
     return [
-        HumanPart(f"{arm}_hand", shapes.ellipsoid(HAND_RADII_M), HAND_RGB),
-        HumanPart(f"{arm}_forearm", shapes.capsule_z(FOREARM_LENGTH_M, FOREARM_RADIUS_M), SKIN_RGB),
-        HumanPart(f"{arm}_upper_arm", shapes.capsule_z(UPPER_ARM_LENGTH_M, UPPER_ARM_RADIUS_M), SLEEVE_RGB),
+        HumanPart(f"{arm}_hand", shapes.ellipsoid(HAND_RADII_M), hand_rgb),
+        HumanPart(f"{arm}_forearm", shapes.capsule_z(FOREARM_LENGTH_M, FOREARM_RADIUS_M), skin_rgb),
+        HumanPart(f"{arm}_upper_arm", shapes.capsule_z(UPPER_ARM_LENGTH_M, UPPER_ARM_RADIUS_M), sleeve_rgb),
     ]
 
 

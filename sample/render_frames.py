@@ -3,6 +3,7 @@
 Recorded (human) domain: workspace + toys + exoskeleton arms + operator's arms.
 Robot domain (ground truth, teleop): workspace + toys + robot arms.
 Reference: workspace + toys at rest.
+``hard=True`` adds the hard cases' human-domain parts (``sample.hard``) and their colours.
 
 The static workspace (table, floor, wall, mounts, basket) never moves, so it is rendered once and
 textured once; each frame renders only the moving parts and composites them over it by depth.
@@ -16,6 +17,7 @@ import numpy as np
 
 from render.renderer import Renderer, RenderResult, part_poses_from_links
 from render.urdf_visuals import load_visuals
+from sample import hard as hard_cases
 from sample import human
 from sample.scene import Scene
 
@@ -32,6 +34,8 @@ class DomainFrame:
     normal_camera: np.ndarray  # (H, W, 3) float32
     human_mask: np.ndarray  # (H, W) bool: operator + exoskeleton pixels (recorded domain), else all False
     robot_mask: np.ndarray  # (H, W) bool: robot pixels (robot domain), else all False
+    part_id: np.ndarray | None = None  # (H, W) int32: the visible part (SampleRenderer ids), -1 = none
+    human_case: np.ndarray | None = None  # (H, W) uint8: hard.HUMAN_CASES code (recorded domain), else 0
 
 
 def add_urdf_merged(renderer: Renderer, urdf_path: str, prefix: str) -> dict[str, list[int]]:
@@ -78,8 +82,9 @@ def _texture(name: str, xyz_world: np.ndarray) -> np.ndarray:
 class SampleRenderer:
     """All renderers of one session: the static workspace (rendered once) and every moving part."""
 
-    def __init__(self, scene: Scene, robot_urdf: str, exo_urdf: str) -> None:
+    def __init__(self, scene: Scene, robot_urdf: str, exo_urdf: str, hard: bool = False) -> None:
         self.scene = scene
+        self.hard = hard
         K = scene.intrinsics.K
         static = Renderer(scene.intrinsics, first_part_id=0)
         static_ids: dict[int, np.ndarray] = {}
@@ -110,16 +115,45 @@ class SampleRenderer:
         self.exo_links: dict[str, dict[str, list[int]]] = {}
         self.robot_links: dict[str, dict[str, list[int]]] = {}
         self.human_ids: dict[str, dict[str, int]] = {}
+        colours = ((hard_cases.HARD_HAND_RGB, hard_cases.HARD_SKIN_RGB, hard_cases.HARD_SLEEVE_RGB) if hard
+                   else (human.HAND_RGB, human.SKIN_RGB, human.SLEEVE_RGB))
         for arm in scene.arms:
             self.exo_links[arm] = add_urdf_merged(dyn, exo_urdf, f"{arm}_exo")
             self.robot_links[arm] = add_urdf_merged(dyn, robot_urdf, f"{arm}_robot")
             self.human_ids[arm] = {p.name: dyn.add_part(p.name, *p.mesh, p.color_rgb)
-                                   for p in human.human_arm_parts(arm)}
+                                   for p in human.human_arm_parts(arm, *colours)}
+        # The hard parts come after every default part, so the default parts keep their ids.
+        self.hard_ids: dict[str, int] = {}
+        hard_case_of: dict[int, int] = {}
+        if hard:
+            for p in hard_cases.hard_parts(scene.arms):
+                self.hard_ids[p.name] = dyn.add_part(p.name, *p.mesh, p.face_rgb)
+                hard_case_of[self.hard_ids[p.name]] = hard_cases.HUMAN_CASES[p.case]
         exo_ids = {i for arm in scene.arms for ids in self.exo_links[arm].values() for i in ids}
         operator_ids = {i for arm in scene.arms for i in self.human_ids[arm].values()}
-        self._human_set = np.array(sorted(exo_ids | operator_ids))
         self._robot_set = np.array(sorted({i for arm in scene.arms for ids in self.robot_links[arm].values()
                                            for i in ids}))
+        # Lookup tables indexed by part id + 1 (so -1, nothing, is row 0): one gather per frame.
+        n_lut = DYNAMIC_FIRST_ID + len(dyn.part_names) + 1
+        self._human_case_lut = np.zeros(n_lut, np.uint8)
+        self._human_case_lut[np.array(sorted(exo_ids | operator_ids)) + 1] = hard_cases.HUMAN_CASES["exo_arm"]
+        # The operator's arms' skin and cloth (hands, forearms, upper arms, loose sleeves; not the exoskeleton).
+        self._arm_lut = np.zeros(n_lut, bool)
+        self._arm_lut[np.array(sorted(operator_ids)) + 1] = True
+        for pid, code in hard_case_of.items():
+            self._human_case_lut[pid + 1] = code
+            self._arm_lut[pid + 1] = code == hard_cases.HUMAN_CASES["loose_sleeve"]
+        self._object_lut = np.full(n_lut, -1, np.int16)  # index into scene.objects
+        for k, obj in enumerate(scene.objects):
+            self._object_lut[self.object_ids[obj.name] + 1] = k
+
+    def object_index(self, part_id: np.ndarray) -> np.ndarray:
+        """(H, W) int16: index into ``scene.objects`` of the object seen at each pixel, -1 = none."""
+        return self._object_lut[part_id + 1]
+
+    def arm_mask(self, part_id: np.ndarray) -> np.ndarray:
+        """(H, W) bool: the exoskeleton operator's arms (hands, forearms, upper arms, loose sleeves)."""
+        return self._arm_lut[part_id + 1]
 
     def _objects(self, T_world_objects: dict[str, np.ndarray]) -> dict[int, np.ndarray]:
         return {self.object_ids[name]: self.scene.T_camera_world @ T for name, T in T_world_objects.items()}
@@ -132,19 +166,25 @@ class SampleRenderer:
         rgb, depth, normal, part_id = bg.rgb.copy(), bg.depth_m.copy(), bg.normal_camera.copy(), bg.part_id.copy()
         rgb[front], depth[front], normal[front], part_id[front] = (dyn.rgb[front], dyn.depth_m[front],
                                                                    dyn.normal_camera[front], dyn.part_id[front])
-        human_mask = np.isin(part_id, self._human_set) if human_domain else np.zeros(part_id.shape, bool)
+        human_case = self._human_case_lut[part_id + 1] if human_domain else np.zeros(part_id.shape, np.uint8)
         robot_mask = np.isin(part_id, self._robot_set) if robot_domain else np.zeros(part_id.shape, bool)
-        return DomainFrame(rgb=rgb, depth_m=depth, normal_camera=normal, human_mask=human_mask,
-                           robot_mask=robot_mask)
+        return DomainFrame(rgb=rgb, depth_m=depth, normal_camera=normal, human_mask=human_case > 0,
+                           robot_mask=robot_mask, part_id=part_id, human_case=human_case)
 
     def render_recorded(self, T_world_objects: dict[str, np.ndarray], link_poses: dict[str, dict[str, np.ndarray]],
-                        human_poses_world: dict[str, dict[str, np.ndarray]]) -> DomainFrame:
-        """Human domain: exoskeleton at ``link_poses[arm]`` (T_base_link), operator parts at world poses."""
+                        human_poses_world: dict[str, dict[str, np.ndarray]],
+                        hard_poses_world: dict[str, np.ndarray] | None = None) -> DomainFrame:
+        """Human domain: exoskeleton at ``link_poses[arm]`` (T_base_link), operator parts at world poses.
+
+        ``hard_poses_world``: world poses of the hard parts to show (``hard=True`` renderers; name -> 4x4).
+        """
         poses = self._objects(T_world_objects)
         for arm in self.scene.arms:
             poses.update(part_poses_from_links(self.exo_links[arm], self.scene.T_camera_base(arm), link_poses[arm]))
             for name, T in human_poses_world[arm].items():
                 poses[self.human_ids[arm][name]] = self.scene.T_camera_world @ T
+        for name, T in (hard_poses_world or {}).items():
+            poses[self.hard_ids[name]] = self.scene.T_camera_world @ T
         return self._finish(poses, human_domain=True, robot_domain=False)
 
     def render_robot(self, T_world_objects: dict[str, np.ndarray],

@@ -5,11 +5,16 @@ signal-dependent noise (JPEG artefacts come from the writer when the rig stores 
 error grows with the square of the distance (stereo triangulation), holes along depth
 discontinuities (occlusion shadow to the left of near objects, since depth is computed from
 the left imager) and at grazing angles, a sprinkle of dropouts, and nothing beyond the range.
+
+The hard sample (``--hard``, :data:`HARD_SENSOR`) adds two effects real stereo cameras also have:
+a slight optical blur of the colour image (before the noise, as the lens comes before the pixel)
+and "flying pixels" in depth, whose value lies between the near and the far side of an edge.
 """
 
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -34,6 +39,32 @@ _DROPOUT_Z = 2.748
 """Standard-normal quantile of 1 - DEPTH_DROPOUT_FRAC (scipy.stats.norm.ppf(0.997))."""
 JPEG_QUALITY = 90
 """Quality of the rig's compressed colour topic (RealSense ROS driver default-ish)."""
+RGB_BLUR_SIGMA_PX = 0.8
+"""Std (px) of the Gaussian optical blur of the hard sample's colour (lens + demosaicing softness)."""
+FLYING_PIXEL_FRAC = 0.35
+"""Fraction of the pixels along depth edges (3x3 depth range over the discontinuity threshold) that
+read a depth between the near and the far side instead of either (the hard sample's depth)."""
+FLYING_PIXEL_MIX = (0.1, 0.9)
+"""A flying pixel's depth is near + t * (far - near), t uniform in this range."""
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """Which optional effects a camera adds on top of the default noise model (0 = off)."""
+
+    blur_sigma_px: float = 0.0
+    flying_pixel_frac: float = 0.0
+
+    def describe(self) -> dict:
+        """The model's constants, for ``info.json`` ``sensor_model``."""
+        return {"rgb_blur_sigma_px": self.blur_sigma_px, "depth_flying_pixel_frac": self.flying_pixel_frac,
+                "depth_flying_pixel_mix": list(FLYING_PIXEL_MIX) if self.flying_pixel_frac > 0 else None}
+
+
+DEFAULT_SENSOR = SensorModel()
+"""The default sample's camera: colour and depth noise, holes, no blur, no flying pixels."""
+HARD_SENSOR = SensorModel(blur_sigma_px=RGB_BLUR_SIGMA_PX, flying_pixel_frac=FLYING_PIXEL_FRAC)
+"""The hard sample's camera (recordings, reference and the teleop dataset alike)."""
 
 
 class NoisePool:
@@ -96,12 +127,44 @@ def _unit_rays(K_flat: tuple[float, ...], h: int, w: int) -> np.ndarray:
     return (rays / np.linalg.norm(rays, axis=-1, keepdims=True)).astype(np.float32)
 
 
+def blur_rgb(rgb: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Gaussian optical blur of a uint8 image (returned as is for ``sigma_px`` <= 0)."""
+    if sigma_px <= 0:
+        return rgb
+    return cv2.GaussianBlur(rgb, (0, 0), sigmaX=sigma_px, borderType=cv2.BORDER_REPLICATE)
+
+
+_SQUARE = np.ones((3, 3), np.uint8)
+
+
+def flying_pixels(depth_m: np.ndarray, frac: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (H, W) bool along depth edges chosen to fly, and their depth (H, W) float32 (0 elsewhere).
+
+    An edge pixel has a 3x3 neighbourhood whose depth range exceeds the discontinuity threshold;
+    ``frac`` of them read a depth interpolated between that neighbourhood's near and far values
+    (stereo matching windows straddling the edge), at any fraction in :data:`FLYING_PIXEL_MIX`.
+    """
+    z = depth_m.astype(np.float32)
+    valid = z > 0
+    near = cv2.erode(np.where(valid, z, np.float32(1e3)), _SQUARE, borderType=cv2.BORDER_REPLICATE)
+    far = cv2.dilate(z, _SQUARE, borderType=cv2.BORDER_REPLICATE)  # empty pixels (0) never win a max
+    edge = valid & (far - near > np.maximum(np.float32(0.02), np.float32(DEPTH_EDGE_REL) * near))
+    fly = edge & (rng.random(z.shape, dtype=np.float32) < frac)
+    t = rng.uniform(*FLYING_PIXEL_MIX, size=int(fly.sum())).astype(np.float32)
+    value = np.zeros_like(z)
+    value[fly] = near[fly] + t * (far[fly] - near[fly])
+    return fly, value
+
+
 def add_depth_noise(depth_m: np.ndarray, normal_camera: np.ndarray, K: np.ndarray, noise: NoisePool,
-                    rng: np.random.Generator) -> np.ndarray:
+                    rng: np.random.Generator, flying_pixel_frac: float = 0.0) -> np.ndarray:
     """Noisy depth (H, W) float32 metres, 0 = no reading, from a clean render (0 = no hit).
 
     Noise std grows as z^2; half of it is spatially smooth (stereo matching errors come in
     patches), half per pixel. Holes: discontinuities (with shadow), grazing angles, dropouts, range.
+    ``flying_pixel_frac`` > 0 adds :func:`flying_pixels` (drawn after everything else, so the
+    default model's draws and output are unchanged); they may fill discontinuity holes, as they do
+    in real stereo depth.
     """
     h, w = depth_m.shape
     z = depth_m.astype(np.float32)
@@ -119,7 +182,22 @@ def add_depth_noise(depth_m: np.ndarray, normal_camera: np.ndarray, K: np.ndarra
     holes |= noise.take((h, w), rng) > _DROPOUT_Z  # a normal sample beyond this is as rare as a dropout
     holes |= (z < DEPTH_MIN_M) | (z > DEPTH_MAX_M)
     out = np.where(valid & ~holes, noisy, 0.0).astype(np.float32)
+    if flying_pixel_frac > 0:
+        fly, value = flying_pixels(z, flying_pixel_frac, rng)
+        fly &= (value >= DEPTH_MIN_M) & (value <= DEPTH_MAX_M)
+        out[fly] = value[fly] + (sigma * 0.7 * white)[fly]
     return np.maximum(out, 0.0)
+
+
+def degrade(rgb: np.ndarray, depth_m: np.ndarray, normal_camera: np.ndarray, K: np.ndarray, noise: NoisePool,
+            rng: np.random.Generator, model: SensorModel = DEFAULT_SENSOR) -> tuple[np.ndarray, np.ndarray]:
+    """A clean render through the camera: (noisy uint8 colour, noisy depth m); blur comes before noise.
+
+    With :data:`DEFAULT_SENSOR` this is exactly ``add_rgb_noise`` then ``add_depth_noise`` (same draws).
+    """
+    out_rgb = add_rgb_noise(blur_rgb(rgb, model.blur_sigma_px), noise, rng)
+    out_depth = add_depth_noise(depth_m, normal_camera, K, noise, rng, flying_pixel_frac=model.flying_pixel_frac)
+    return out_rgb, out_depth
 
 
 def depth_to_16uc1(depth_m: np.ndarray) -> np.ndarray:

@@ -119,3 +119,27 @@ def invert(T: np.ndarray) -> np.ndarray:
     out[..., :3, 3] = -np.einsum("...ji,...j->...i", R, t)
     out[..., 3, 3] = 1.0
     return out
+
+
+def frustum_z(length_m: float, radius_start_m: float, radius_end_m: float, sections: int = 32) -> Mesh:
+    """Closed truncated cone along z from the origin (radius ``radius_start_m``) to z = ``length_m``."""
+    angles = np.linspace(0.0, 2 * np.pi, sections, endpoint=False)
+    ring = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    verts = np.concatenate([
+        np.column_stack([radius_start_m * ring, np.zeros(sections)]),
+        np.column_stack([radius_end_m * ring, np.full(sections, length_m)]),
+        [[0.0, 0.0, 0.0], [0.0, 0.0, length_m]],
+    ])
+    i = np.arange(sections)
+    j = (i + 1) % sections
+    c0, c1 = 2 * sections, 2 * sections + 1
+    side = np.concatenate([np.column_stack([i, j, sections + j]), np.column_stack([i, sections + j, sections + i])])
+    caps = np.concatenate([np.column_stack([np.full(sections, c0), j, i]),
+                           np.column_stack([np.full(sections, c1), sections + i, sections + j])])
+    return verts, np.concatenate([side, caps]).astype(np.int32)
+
+
+def transformed(mesh: Mesh, T: np.ndarray) -> Mesh:
+    """The mesh with its vertices mapped by the 4x4 ``T`` (new frame <- mesh frame)."""
+    v, f = mesh
+    return v @ T[:3, :3].T + T[:3, 3], f

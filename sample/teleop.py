@@ -6,6 +6,8 @@ no exoskeleton), so this is the robot-domain dataset an adapted sample should re
 are rendered on the uniform ``fps`` grid (LeRobot's timeline), with the same colour and depth
 sensor model as the recordings; state and joints come from the true joints, as a robot's own
 encoders would give them. Written with ``stages.write.LeRobotWriter`` (video RGB, native depth).
+``hard=True``: the hard sample's robot domain (the pushed box on its path, held toys, the hard
+sensor model with blur and flying pixels; no people, since the robot replaces them all).
 """
 
 from __future__ import annotations
@@ -24,14 +26,15 @@ TELEOP_REPO_ID = "local/airexo2_sample_teleop"
 _RNG_TELEOP = 100
 
 
-def generate_teleop(out: Path, seed: int = 0, n_episodes: int = 3, short: bool = False) -> SampleSummary:
+def generate_teleop(out: Path, seed: int = 0, n_episodes: int = 3, short: bool = False,
+                    hard: bool = False) -> SampleSummary:
     """Write the teleop LeRobot dataset to ``out`` (which must not exist yet; LeRobot creates it)."""
     t_start = time.perf_counter()
     out = Path(out)
     if out.exists():
         raise FileExistsError(f"{out} exists; the teleop dataset is written to a new folder")
-    gen = SampleGenerator(seed)
-    files = plan_files(gen.scene, gen.fks, seed, n_episodes, short)
+    gen = SampleGenerator(seed, hard=hard)
+    files = plan_files(gen.scene, gen.fks, seed, n_episodes, short, hard=hard)
     calibration = gen.calibrate(files)
     fps = int(round(timing.CAMERA_RATE_HZ))
     intr = gen.scene.intrinsics
@@ -52,18 +55,20 @@ def generate_teleop(out: Path, seed: int = 0, n_episodes: int = 3, short: bool =
                 lp = {arm: {name: T[i] for name, T in links[arm].items()} for arm in gen.arms}
                 frame = gen.renderer.render_robot(object_poses(gen.scene, slot, gen.fks, float(t[i])), lp)
                 nrng = _rng(seed, _RNG_TELEOP, slot.index, i)
-                rgb[i] = sensors.add_rgb_noise(frame.rgb, gen.noise, nrng)
-                depth[i] = sensors.depth_to_16uc1(
-                    sensors.add_depth_noise(frame.depth_m, frame.normal_camera, intr.K, gen.noise, nrng))
+                rgb[i], depth_m = sensors.degrade(frame.rgb, frame.depth_m, frame.normal_camera, intr.K, gen.noise,
+                                                  nrng, gen.sensor)
+                depth[i] = sensors.depth_to_16uc1(depth_m)
                 state[i], joints[i] = gen.state_rows(truth, i)
             label = f"teleop#{slot.index}"
             writer.add_episode(WriteEpisode(label=label, task=slot.task, rgb=rgb, depth_mm=depth, state=state,
                                             joints=joints))
             summary.episodes.append({"index": slot.index, "file": None, "source": label, "task": slot.task,
                                      "frames": n, "duration_s": round((n - 1) / fps, 3)})
-        provenance = {"inputs": {}, "config": {"generator": "python -m sample --mode teleop", "seed": seed,
-                                               "episodes": n_episodes, "short": short},
-                      "project_version": _project_version()}
+        config = {"generator": "python -m sample --mode teleop", "seed": seed, "episodes": n_episodes,
+                  "short": short}
+        if hard:  # only then: the default dataset's metadata stays byte for byte what it was
+            config |= {"hard": True, "sensor_model": gen.sensor.describe()}
+        provenance = {"inputs": {}, "config": config, "project_version": _project_version()}
         writer.finalize(airexo_metadata(intr, calibration, gen.arms, provenance))
     summary.seconds = time.perf_counter() - t_start
     return summary
