@@ -50,8 +50,19 @@ bench: $(SAMPLE_DIR)/dataset.yaml  ## pipeline throughput/floor/memory -> output
 push:  ## upload a converted dataset: make push DATASET_DIR=outputs/sample REPO=user/name
 	$(PY) -m pipeline push $(DATASET_DIR) $(REPO) $(ARGS)
 
-fidelity: $(SAMPLE_DIR)/dataset.yaml  ## adapted frames vs ground_truth/ -> outputs/fidelity.json
-	$(PY) -m fidelity $(DATASET) $(OUT) $(ARGS)
+# `make fidelity`: the default and the hard sample (generated when missing); DATASET= or OUT= given: that one
+# dataset. python -m fidelity.suite converts a scene first when OUT/meta/info.json is missing.
+HARD_DIR ?= data/sample_hard
+FIDELITY_ONE = $(filter command line environment,$(origin DATASET) $(origin OUT))
+FIDELITY_SCENES = $(if $(FIDELITY_ONE),--scene $(DATASET_NAME) $(DATASET) $(OUT),\
+  --scene default $(SAMPLE_DIR) $(OUT) --scene hard $(HARD_DIR) outputs/$(notdir $(HARD_DIR)))
+
+$(HARD_DIR)/dataset.yaml:
+	$(PY) -m sample --hard --out $(HARD_DIR)
+
+fidelity: $(if $(FIDELITY_ONE),$(if $(filter $(SAMPLE_DIR),$(DATASET)),$(SAMPLE_DIR)/dataset.yaml),\
+  $(SAMPLE_DIR)/dataset.yaml $(HARD_DIR)/dataset.yaml)  ## adapted frames vs ground_truth/ (default + hard sample) -> outputs/fidelity.json
+	$(PY) -m fidelity.suite $(FIDELITY_SCENES) $(if $(WORKERS),--workers $(WORKERS)) $(ARGS)
 
 calibrate: $(if $(filter $(SAMPLE_DIR),$(DATASET)),$(SAMPLE_DIR)/dataset.yaml)  ## ArUco + differentiable-rendering calibration -> outputs/calibration/<name>/
 	$(PY) -m calibrate $(DATASET) $(ARGS)

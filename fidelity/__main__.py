@@ -1,4 +1,9 @@
-"""``python -m fidelity DATASET_DIR CONVERTED_DATASET [--out outputs/fidelity.json]``: the fidelity table."""
+"""``python -m fidelity DATASET_DIR CONVERTED_DATASET [--out outputs/fidelity.json]``: the fidelity table.
+
+Writes the metrics (:meth:`fidelity.metrics.FidelityAccumulator.summary`) with ``met`` (target key ->
+bool, null without a value) and ``episodes``. Several scenes in one file, converting first where needed:
+``python -m fidelity.suite`` (``make fidelity``).
+"""
 
 from __future__ import annotations
 
@@ -23,21 +28,52 @@ ROWS = (
     ("depth_p95_mm", "depth error, 95th percentile", "mm", "{:.1f}"),
     ("depth_region_median_mm", "depth error in region, median", "mm", "{:.1f}"),
     ("depth_region_p95_mm", "depth error in region, p95", "mm", "{:.1f}"),
+    ("psnr_inpaint_db", "PSNR, human/exo minus robot", "dB", "{:.2f}"),
+    ("human_left_frac", "human pixels left", "", "{:.5f}"),
+    ("human_indistinct_px", "human pixels indistinct", "px", "{:d}"),
+    ("human_other_px", "human pixels now something else", "px", "{:d}"),
+    ("object_kept_frac", "object pixels kept", "", "{:.4f}"),
 )
+CASE_ROWS = {"human": ("human_left_frac", "left", "{:.5f}"), "object": ("object_kept_frac", "kept", "{:.4f}")}
+"""Per kind of case: the fraction shown per case in the table (and judged against its target)."""
+
+
+def _is_missing(v: object) -> bool:
+    return v is None or (isinstance(v, float) and math.isnan(v))
+
+
+def _row(label: str, key: str, v: object, unit: str, fmt: str) -> str:
+    value = "n/a" if _is_missing(v) else fmt.format(v)
+    target = f"{TARGETS[key][0]} {TARGETS[key][1]:g}" if key in TARGETS else ""
+    ok = meets(key, v)
+    return (f"{label:<32} {value + (' ' + unit if unit and value != 'n/a' else ''):>10}  {target:<10} "
+            f"{'' if ok is None else ('yes' if ok else 'NO')}")
 
 
 def format_table(result: dict) -> str:
-    """The printed table: metric, value, target, met."""
+    """The printed table: metric, value, target, met; then the human/object fractions per scene case."""
     lines = [f"{'metric':<32} {'value':>10}  {'target':<10} met", "-" * 60]
     for key, label, unit, fmt in ROWS:
-        v = result.get(key)
-        value = "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v)
-        target = f"{TARGETS[key][0]} {TARGETS[key][1]:g}" if key in TARGETS else ""
-        ok = meets(key, v)
-        lines.append(f"{label:<32} {value + (' ' + unit if unit and value != 'n/a' else ''):>10}  {target:<10} "
-                     f"{'' if ok is None else ('yes' if ok else 'NO')}")
+        lines.append(_row(label, key, result.get(key), unit, fmt))
+    for kind, cases in (result.get("cases") or {}).items():
+        key, word, fmt = CASE_ROWS[kind]
+        for name, case in (cases or {}).items():
+            lines.append(_row(f"  {kind} {word}: {name}", key, case.get(key), "", fmt) + f"  ({case['px']} px)")
     lines.append(f"{result.get('frames', 0)} frames over {len(result.get('episodes', []))} episodes")
     return "\n".join(lines)
+
+
+def with_targets_met(result: dict) -> dict:
+    """``result`` with ``met`` (target key -> bool | None) at the top and ``met`` in each case entry."""
+    out = dict(result)
+    out["met"] = {key: meets(key, result.get(key)) for key in TARGETS}
+    cases = result.get("cases")
+    if cases:
+        out["cases"] = {kind: None if entries is None else
+                        {name: {**case, "met": meets(CASE_ROWS[kind][0], case.get(CASE_ROWS[kind][0]))}
+                         for name, case in entries.items()}
+                        for kind, entries in cases.items()}
+    return out
 
 
 def _json_safe(obj):
@@ -64,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(format_table(result))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(_json_safe(result), indent=2) + "\n")
+    args.out.write_text(json.dumps(_json_safe(with_targets_met(result)), indent=2) + "\n")
     print(f"wrote {args.out}")
     return 0
 

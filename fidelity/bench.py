@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from fidelity.__main__ import _json_safe, format_table
-from fidelity.evaluate import align_monotone, evaluate_visual, ground_truth_files
+from fidelity.evaluate import align_monotone, case_legends, evaluate_visual, ground_truth_files
 from fidelity.metrics import FidelityAccumulator
 from fidelity.qa import EpisodeQA
 
@@ -46,7 +46,8 @@ def run(dataset_dir: Path, out_dir: Path, episodes: int | None, visual_cfg: Any)
     t_ref = time.perf_counter() - t0
     spans = [s for f in paths.recordings() for s in scan_episodes(f)]
     gt_files = ground_truth_files(paths.root) if paths.ground_truth_dir.is_dir() else []
-    total = FidelityAccumulator()
+    legends = case_legends(paths.root)
+    total = FidelityAccumulator(human_legend=legends[0], object_legend=legends[1])
     profile = Profile()
     per_episode = []
     wall = 0.0
@@ -74,8 +75,9 @@ def run(dataset_dir: Path, out_dir: Path, episodes: int | None, visual_cfg: Any)
             frames = align_monotone(np.concatenate([np.concatenate([ep.joints_rad[a], ep.gripper_width_m[a][:, None]],
                                                                    axis=1) for a in config.arm_names], axis=1),
                                     gt["joints"].astype(np.float64))
-            acc = evaluate_visual(vis, gt, frames)
-            evaluate_visual(vis, gt, frames, total)
+            acc = evaluate_visual(vis, gt, frames, FidelityAccumulator(human_legend=legends[0],
+                                                                       object_legend=legends[1]))
+            total.merge(acc)
             row["fidelity"] = acc.summary()
         per_episode.append(row)
     report = {"dataset": str(dataset_dir), "reference_s": t_ref, "frames": profile.frames,

@@ -2,7 +2,10 @@
 
 Ground truth (written by ``python -m sample``): ``ground_truth/episode_<k>.npz`` per recorded episode
 with ``joints`` (N, 8 * arms), ``robot_rgb`` (N, H, W, 3), ``robot_depth_mm`` (N, H, W),
-``robot_mask`` and ``human_mask`` (N, H, W) at every recorded colour frame.
+``robot_mask`` and ``human_mask`` (N, H, W) at every recorded colour frame; newer ground truth adds
+``recorded_rgb`` (N, H, W, 3, the clean recorded frame), ``human_case`` and ``object_case`` (N, H, W)
+uint8 codes named by ``ground_truth/info.json`` ``human_cases`` / ``object_cases`` (name -> code), which
+give ``human_left_frac`` / ``object_kept_frac`` and the per-case table (null without them).
 
 Matching: converted episode ``i`` is the ``i``-th ground-truth episode that has frames (filtering
 may drop episodes; then they are matched by joints instead). Within an episode, converted frames are
@@ -11,8 +14,9 @@ ground-truth frames by a monotone dynamic-programming match on ``observation.joi
 
 The dataset does not store the robot silhouette, so it is recovered: the robot is rendered from
 ``observation.joints`` with the dataset's own calibration (``meta/airexo.json``), and a rendered pixel
-counts as visible where the adapted depth equals the robot's depth (the depth adaptor writes the
-robot's depth exactly where it won the z-test, and the depth stream is lossless).
+counts as visible where the adapted depth is the robot's depth (the depth adaptor writes the robot's
+depth where it won the z-test, the depth stream is lossless; the camera-matched robot's depth noise
+is allowed for: :func:`visible_robot`).
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from fidelity.metrics import FidelityAccumulator
@@ -33,7 +38,13 @@ from schemas.errors import InputError
 DECODE_CHUNK = 64
 """Frames decoded at a time (bounded memory on long episodes)."""
 ROBOT_DEPTH_TOL_MM = 2
-"""Adapted depth within this of the rendered robot depth: the pixel shows the robot."""
+"""Adapted depth within this of the rendered robot depth: the pixel shows the robot (noise-free robot depth)."""
+ROBOT_NOISE_WINDOW_MM = 60
+"""Residuals adapted - rendered within this feed the per-frame robot depth noise estimate."""
+ROBOT_NOISE_MIN_PX = 200
+"""Fewer such pixels: no estimate (exact test)."""
+ROBOT_NOISE_SIGMAS = 4.0
+"""Tolerance in estimated noise sigmas: a noisy robot pixel fails it about once in 16,000."""
 
 
 def ground_truth_files(dataset_dir: Path) -> list[Path]:
@@ -44,6 +55,27 @@ def ground_truth_files(dataset_dir: Path) -> list[Path]:
         raise InputError("no ground_truth/episode_<k>.npz files (only the sample and similar datasets have them)",
                          file=gt_dir)
     return files
+
+
+def case_legends(dataset_dir: Path) -> tuple[dict[str, int], dict[str, int]]:
+    """(human, object) case legends (name -> code) from ``ground_truth/info.json``; empty when absent.
+
+    Read at the top level or under ``"ground_truth"`` (either place is accepted, so the writer may choose).
+    """
+    path = Path(dataset_dir) / "ground_truth" / "info.json"
+    info = json.loads(path.read_text()) if path.is_file() else {}
+    nested = info.get("ground_truth") if isinstance(info.get("ground_truth"), dict) else {}
+
+    def legend(key: str) -> dict[str, int]:
+        raw = info.get(key, nested.get(key)) or {}
+        return {str(k): int(v) for k, v in raw.items()}
+
+    return legend("human_cases"), legend("object_cases")
+
+
+def frame_truth(gt: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray | None]:
+    """The optional per-frame ground truth :meth:`FidelityAccumulator.add` takes (None for missing keys)."""
+    return {key: (gt[key][k] if key in gt else None) for key in ("recorded_rgb", "human_case", "object_case")}
 
 
 def align_monotone(query: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -86,7 +118,7 @@ def evaluate_visual(visual: VisualEpisode, gt: dict[str, np.ndarray], frames: np
     for i, k in enumerate(idx):
         acc.add(visual.rgb[i], gt["robot_rgb"][k], gt["human_mask"][k],
                 None if visual.robot_mask is None else visual.robot_mask[i], gt["robot_mask"][k],
-                visual.depth_mm[i], gt["robot_depth_mm"][k])
+                visual.depth_mm[i], gt["robot_depth_mm"][k], **frame_truth(gt, k))
     return acc
 
 
@@ -193,9 +225,32 @@ class RobotSilhouette:
 def visible_robot(
     robot_depth_m: np.ndarray, adapted_depth_mm: np.ndarray, tol_mm: int = ROBOT_DEPTH_TOL_MM
 ) -> np.ndarray:
-    """Rendered robot pixels whose adapted depth is the robot's own depth (it won the z-test there)."""
+    """Rendered robot pixels whose adapted depth is the robot's own depth (it won the z-test there).
+
+    The adaptor may give the pasted robot the camera's depth noise (``stages.camera_match``: std k z^2,
+    holes, flying pixels), so "the robot's own depth" allows for noise of the size this frame shows:
+    k is estimated from the residuals adapted - rendered near zero (a MAD, robust to the occluded
+    pixels among them) and the tolerance is ``max(tol_mm, ROBOT_NOISE_SIGMAS * k z^2)``; without
+    noise k is 0 and the test is the exact one. A robot pixel with no depth reading (a hole) counts as
+    visible when a visible robot pixel touches it: its colour still shows the robot.
+    """
     r = np.round(robot_depth_m * 1000.0).astype(np.int32)
-    return (r > 0) & (np.abs(adapted_depth_mm.astype(np.int32) - r) <= tol_mm)
+    rendered = r > 0
+    a = adapted_depth_mm.astype(np.int32)
+    resid = a - r
+    z2 = (r.astype(np.float32) / 1000.0) ** 2
+    near = rendered & (a > 0) & (np.abs(resid) <= ROBOT_NOISE_WINDOW_MM)
+    k = 0.0
+    if np.count_nonzero(near) >= ROBOT_NOISE_MIN_PX:
+        # |n| / z^2 for n ~ N(0, (k z^2)^2): its median is 0.6745 k
+        k = float(np.median(np.abs(resid[near]) / z2[near])) / 0.6745
+    tol = np.maximum(float(tol_mm), ROBOT_NOISE_SIGMAS * k * z2)
+    visible = rendered & (a > 0) & (np.abs(resid) <= tol)
+    holes = rendered & (a == 0)
+    if holes.any():
+        touched = cv2.dilate(visible.view(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        visible |= holes & touched
+    return visible
 
 
 def evaluate_dataset(dataset_dir: Path, converted_root: Path, max_episodes: int | None = None
@@ -204,7 +259,8 @@ def evaluate_dataset(dataset_dir: Path, converted_root: Path, max_episodes: int 
     gt_files = ground_truth_files(dataset_dir)
     _ds, episodes, airexo = open_converted(converted_root)
     silhouette = RobotSilhouette(dataset_dir, airexo) if airexo.get("arms") else None
-    total = FidelityAccumulator()
+    human_legend, object_legend = case_legends(dataset_dir)
+    total = FidelityAccumulator(human_legend=human_legend, object_legend=object_legend)
     per_episode = []
     gts = [dict(np.load(f)) for f in gt_files] if len(gt_files) != len(episodes) else None
     for n, ep in enumerate(episodes[:max_episodes]):
@@ -213,15 +269,15 @@ def evaluate_dataset(dataset_dir: Path, converted_root: Path, max_episodes: int 
         else:  # episodes were filtered out: pick the ground truth whose joints match best
             gt = min(gts, key=lambda g: _joint_distance(ep.joints, g["joints"]))
         frames = align_monotone(ep.joints.astype(np.float64), gt["joints"].astype(np.float64))
-        acc = FidelityAccumulator()
+        acc = FidelityAccumulator(human_legend=human_legend, object_legend=object_legend)
         for i, rgb, depth in ep.frames():
             k = frames[i]
             robot = None
             if silhouette is not None:
                 robot = visible_robot(silhouette.depth_m(ep.joints[i]), depth)
-            for a in (acc, total):
-                a.add(rgb, gt["robot_rgb"][k], gt["human_mask"][k], robot, gt["robot_mask"][k], depth,
-                      gt["robot_depth_mm"][k])
+            acc.add(rgb, gt["robot_rgb"][k], gt["human_mask"][k], robot, gt["robot_mask"][k], depth,
+                    gt["robot_depth_mm"][k], **frame_truth(gt, k))
+        total.merge(acc)  # each frame is measured once, not once per accumulator
         per_episode.append({"episode_index": ep.index, **acc.summary()})
     return {**total.summary(), "episodes": per_episode}
 

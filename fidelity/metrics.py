@@ -7,7 +7,26 @@
 * robot silhouette IoU, accumulated over all frames (sum of intersections / sum of unions);
 * depth error |adapted - true| (mm) over pixels valid (non-zero) in both, as an exact integer
   histogram, so the median and 95th percentile over millions of pixels need O(1) memory;
-* temporal flicker of a refined robot (:func:`temporal_flicker`).
+* temporal flicker of a refined robot (:func:`temporal_flicker`);
+* when the ground truth has them (``recorded_rgb``, ``human_case``, ``object_case``), whether the human
+  was removed and the objects kept, in total and per scene case. Pixels are compared by their distance
+  in :func:`codec_space` (YCbCr with the chroma low-passed): 4:2:0 chroma subsampling (the rig's JPEG,
+  then the dataset's video) smears colour across edges by a pixel or two, so a plain RGB distance is
+  tens of levels off at every coloured edge of a perfectly passed-through object; luma keeps its full
+  resolution, so a changed pixel still shows.
+
+  - ``human_left_frac``: over the true human/exoskeleton pixels that are not true robot pixels, the
+    fraction where the adapted pixel still *shows the human*: its colour lies on the line from the
+    truth to the recorded colour (within :data:`OBJECT_KEPT_DIST`, the noise bound) and strictly past
+    the midpoint, i.e. nearer the recorded frame than the truth. Where the recorded frame and the truth
+    differ by no more than :data:`HUMAN_DISTINCT_DIST` the image cannot tell human from robot domain
+    (``human_indistinct_px``: neither left nor removed, not in the fraction's denominator). A colour
+    off that line (``human_other_px``: inpainted with something that is neither, e.g. another object's
+    colour) is wrong content, which the PSNRs measure, not the human left behind;
+  - ``object_kept_frac``: over the true object pixels that are not true robot pixels, the fraction
+    within :data:`OBJECT_KEPT_DIST` of the truth;
+  - ``psnr_inpaint_db``: PSNR over the human/exoskeleton pixels that are not true robot pixels (what
+    the adaptor had to invent; ``psnr_region_db`` also counts the overlap with the true robot).
 """
 
 from __future__ import annotations
@@ -15,6 +34,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -24,6 +44,58 @@ PSNR_CAP_DB = 100.0
 _C1 = (0.01 * 255) ** 2
 _C2 = (0.03 * 255) ** 2
 _LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+
+CHROMA_SIGMA_PX = 1.5
+"""Gaussian sigma (px) of the chroma low-pass in :func:`codec_space`: the smallest that brings the chroma error
+of passed-through pixels at coloured edges down to the noise (p99 of 50 -> 8 levels on the sample)."""
+OBJECT_KEPT_DIST = 16.0
+"""Distance (:func:`codec_space`, 8-bit levels) from the truth within which an object pixel is kept. On the
+default sample, pixels the adaptor passes through (sensor noise + JPEG q90 + video coding; measured more than
+8 px from any human or robot pixel) exceed it in 0.02 % of all cases and 0.3-0.6 % at strong luma/chroma edges
+(p99 there 12-14), so a perfectly kept object meets the 0.99 target with margin; an erased toy (a coloured
+block on wood: 40-170 levels) falls far outside it."""
+HUMAN_DISTINCT_DIST = 2 * OBJECT_KEPT_DIST
+"""Distance (:func:`codec_space`) the recorded frame must differ from the truth by for a pixel to tell human from
+robot domain. Twice the noise bound, so that with noise below :data:`OBJECT_KEPT_DIST` a passed-through pixel
+(recorded + noise) is always nearer the recorded frame, and an inpainted one (truth + noise) nearer the truth."""
+_YCBCR = np.array([[0.299, 0.587, 0.114], [-0.168736, -0.331264, 0.5], [0.5, -0.418688, -0.081312]],
+                  dtype=np.float32)
+"""BT.601 RGB -> (Y, Cb, Cr) without the chroma offset (distances do not need it)."""
+N_CASE_CODES = 256
+"""Case codes are uint8."""
+
+
+def _sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Squared RGB L2 distance, exact in int32, of (..., 3) uint8 pixel arrays."""
+    d = a.astype(np.int32) - b.astype(np.int32)
+    return np.einsum("...c,...c->...", d, d)
+
+
+def codec_space(rgb: np.ndarray, chroma_sigma_px: float = CHROMA_SIGMA_PX) -> np.ndarray:
+    """(H, W, 3) float32 (Y, Cb, Cr) of an (H, W, 3) uint8 RGB frame, chroma Gaussian-low-passed (0: not).
+
+    Distances here are what 4:2:0 colour coding cannot explain (see the module docstring). The price: an
+    isolated wrong colour a pixel or two wide keeps its luma error but loses most of its chroma error.
+    """
+    ycc = rgb.astype(np.float32) @ _YCBCR.T
+    if chroma_sigma_px > 0:
+        ycc[..., 1:] = cv2.GaussianBlur(ycc[..., 1:], (0, 0), chroma_sigma_px, borderType=cv2.BORDER_REFLECT)
+    return ycc
+
+
+def _sq_dist_f(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Squared L2 distance of (..., 3) float pixel arrays."""
+    d = a - b
+    return np.einsum("...c,...c->...", d, d)
+
+
+def _psnr_from_sse(sse: float, n_values: int) -> float:
+    """PSNR (dB, peak 255) from a sum of squared errors over ``n_values`` channel values (capped)."""
+    return PSNR_CAP_DB if sse == 0 else min(PSNR_CAP_DB, 10.0 * math.log10(255.0**2 * n_values / sse))
+
+
+def _frac(num: int, den: int) -> float:
+    return num / den if den else float("nan")
 
 
 def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
@@ -98,13 +170,35 @@ class DepthErrorHistogram:
         return float(np.searchsorted(np.cumsum(self.counts), rank))
 
 
+def _codes_bincount(codes: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Per-case-code totals (count, or sum of ``weights``) as an (N_CASE_CODES,) array."""
+    out = np.bincount(codes, weights=weights, minlength=N_CASE_CODES)[:N_CASE_CODES]
+    return out if weights is not None else out.astype(np.int64)
+
+
+def _zeros() -> np.ndarray:
+    return np.zeros(N_CASE_CODES, dtype=np.int64)
+
+
+def _case_names(legend: dict[str, int], seen: np.ndarray) -> list[tuple[str, int]]:
+    """(name, code) for every legend entry and every other code with pixels (named ``case_<code>``)."""
+    named = {int(c): n for n, c in legend.items()}
+    codes = sorted(set(named) | {int(c) for c in np.flatnonzero(seen) if c > 0})
+    return [(named.get(c, f"case_{c}"), c) for c in codes]
+
+
 @dataclass
 class FidelityAccumulator:
-    """Accumulates the metrics over frames (and episodes); :meth:`summary` gives the report's numbers."""
+    """Accumulates the metrics over frames (and episodes); :meth:`summary` gives the report's numbers.
+
+    ``human_legend`` / ``object_legend``: case name -> code (``ground_truth/info.json``), to name the
+    per-case results. ``chroma_sigma_px``: :func:`codec_space`'s low-pass (0 for exact hand-made tests).
+    """
 
     psnr_whole: list[float] = field(default_factory=list)
     psnr_region: list[float] = field(default_factory=list)
     psnr_robot: list[float] = field(default_factory=list)
+    psnr_inpaint: list[float] = field(default_factory=list)
     ssim_whole: list[float] = field(default_factory=list)
     ssim_region: list[float] = field(default_factory=list)
     inter: int = 0
@@ -112,6 +206,25 @@ class FidelityAccumulator:
     depth: DepthErrorHistogram = field(default_factory=DepthErrorHistogram)
     depth_region: DepthErrorHistogram = field(default_factory=DepthErrorHistogram)
     frames: int = 0
+    human_legend: dict[str, int] = field(default_factory=dict)
+    object_legend: dict[str, int] = field(default_factory=dict)
+    human_frames: int = 0
+    """Frames whose ground truth has ``human_case`` and ``recorded_rgb`` (else no human metrics)."""
+    human_px: np.ndarray = field(default_factory=_zeros)
+    """Per case code: true human pixels that are not true robot pixels."""
+    human_indistinct_px: np.ndarray = field(default_factory=_zeros)
+    human_left_px: np.ndarray = field(default_factory=_zeros)
+    human_other_px: np.ndarray = field(default_factory=_zeros)
+    """Per case code: distinct pixels whose adapted colour is neither the human's nor the truth's."""
+    human_case_psnr_region: dict[int, list[float]] = field(default_factory=dict)
+    human_case_psnr_inpaint: dict[int, list[float]] = field(default_factory=dict)
+    object_frames: int = 0
+    """Frames whose ground truth has ``object_case`` (else no object metrics)."""
+    object_px: np.ndarray = field(default_factory=_zeros)
+    """Per case code: true object pixels that are not true robot pixels."""
+    object_kept_px: np.ndarray = field(default_factory=_zeros)
+    object_case_psnr: dict[int, list[float]] = field(default_factory=dict)
+    chroma_sigma_px: float = CHROMA_SIGMA_PX
 
     def add(
         self,
@@ -122,11 +235,17 @@ class FidelityAccumulator:
         true_robot_mask: np.ndarray,
         depth_mm: np.ndarray | None,
         true_depth_mm: np.ndarray,
+        *,
+        recorded_rgb: np.ndarray | None = None,
+        human_case: np.ndarray | None = None,
+        object_case: np.ndarray | None = None,
     ) -> None:
         """One frame: adapted vs true colour, the true human/exo ``region``, robot masks and depths.
 
         ``robot_mask`` may be None (a dataset that does not carry it): IoU then skips the frame.
-        ``depth_mm`` may be None likewise (no depth feature).
+        ``depth_mm`` may be None likewise (no depth feature). ``recorded_rgb`` (the clean recorded
+        frame) with ``human_case`` (H, W) uint8 codes gives the human metrics, ``object_case`` the
+        object ones; older ground truth has neither and those metrics stay empty.
         """
         self.frames += 1
         self.psnr_whole.append(psnr(rgb, true_rgb))
@@ -135,6 +254,9 @@ class FidelityAccumulator:
         if region.any():
             self.psnr_region.append(psnr(rgb, true_rgb, region))
             self.ssim_region.append(float(s_map[region].mean()))
+        inpaint = region & ~true_robot_mask
+        if inpaint.any():
+            self.psnr_inpaint.append(psnr(rgb, true_rgb, inpaint))
         if true_robot_mask.any():
             self.psnr_robot.append(psnr(rgb, true_rgb, true_robot_mask))
         if robot_mask is not None:
@@ -143,17 +265,97 @@ class FidelityAccumulator:
         if depth_mm is not None:
             self.depth.add(depth_mm, true_depth_mm)
             self.depth_region.add(depth_mm, true_depth_mm, region)
+        human = human_case is not None and recorded_rgb is not None
+        if human or object_case is not None:
+            sigma = self.chroma_sigma_px
+            ycc, true_ycc = codec_space(rgb, sigma), codec_space(true_rgb, sigma)  # once per frame, for both
+            if human:
+                self._add_human(rgb, true_rgb, ycc, true_ycc, codec_space(recorded_rgb, sigma), human_case,
+                                true_robot_mask)
+            if object_case is not None:
+                self._add_object(rgb, true_rgb, ycc, true_ycc, object_case, true_robot_mask)
 
-    def summary(self) -> dict[str, float | int]:
-        """The report's keys (``psnr_db``, ``psnr_region_db``, ``ssim``, ``robot_iou``, ``depth_median_mm``, ...)."""
+    def _add_human(self, rgb: np.ndarray, true_rgb: np.ndarray, ycc: np.ndarray, true_ycc: np.ndarray,
+                   recorded_ycc: np.ndarray, human_case: np.ndarray, true_robot_mask: np.ndarray) -> None:
+        """Human metrics of one frame (``*_ycc``: :func:`codec_space` of the adapted, true and recorded frames)."""
+        self.human_frames += 1
+        in_human = human_case > 0
+        # per-case PSNR over the whole case region, robot overlap included (as psnr_region_db)
+        codes_all = human_case[in_human]
+        err_all = _sq_dist(rgb[in_human], true_rgb[in_human])
+        self._append_case_psnr(self.human_case_psnr_region, codes_all, err_all)
+        # the rest only where the truth is not the robot: there the robot must cover the human anyway,
+        # and the adapted pixel is the robot's, judged by robot_iou / psnr_robot_db
+        pool = in_human & ~true_robot_mask
+        codes = human_case[pool]
+        err_true = _sq_dist(rgb[pool], true_rgb[pool])
+        adapted, recorded, truth = ycc[pool], recorded_ycc[pool], true_ycc[pool]
+        towards = recorded - truth
+        sep_sq = np.einsum("...c,...c->...", towards, towards)
+        distinct = sep_sq > HUMAN_DISTINCT_DIST**2
+        # position along truth -> recorded (0 at the truth, 1 at the recorded colour) and distance off that line
+        along = np.einsum("...c,...c->...", adapted - truth, towards) / np.maximum(sep_sq, 1e-6)
+        off_sq = _sq_dist_f(adapted, truth + along[:, None] * towards)
+        on_line = off_sq <= OBJECT_KEPT_DIST**2
+        # strictly past the midpoint (= strictly nearer the recorded colour): a pixel halfway counts as removed
+        left = distinct & on_line & (along > 0.5)
+        self.human_px += _codes_bincount(codes)
+        self.human_indistinct_px += _codes_bincount(codes[~distinct])
+        self.human_left_px += _codes_bincount(codes[left])
+        self.human_other_px += _codes_bincount(codes[distinct & ~on_line])
+        self._append_case_psnr(self.human_case_psnr_inpaint, codes, err_true)
+
+    def _add_object(self, rgb: np.ndarray, true_rgb: np.ndarray, ycc: np.ndarray, true_ycc: np.ndarray,
+                    object_case: np.ndarray, true_robot_mask: np.ndarray) -> None:
+        """Object metrics of one frame (``*_ycc`` as in :meth:`_add_human`)."""
+        self.object_frames += 1
+        # a true robot pixel in front of an object is the robot's to get right, not the object's
+        pool = (object_case > 0) & ~true_robot_mask
+        codes = object_case[pool]
+        kept = _sq_dist_f(ycc[pool], true_ycc[pool]) <= OBJECT_KEPT_DIST**2
+        self.object_px += _codes_bincount(codes)
+        self.object_kept_px += _codes_bincount(codes[kept])
+        self._append_case_psnr(self.object_case_psnr, codes, _sq_dist(rgb[pool], true_rgb[pool]))
+
+    def merge(self, other: FidelityAccumulator) -> None:
+        """Add ``other``'s frames (e.g. an episode's into the dataset's total) without recomputing them."""
+        for name in ("psnr_whole", "psnr_region", "psnr_robot", "psnr_inpaint", "ssim_whole", "ssim_region"):
+            getattr(self, name).extend(getattr(other, name))
+        for name in ("inter", "union", "frames", "human_frames", "object_frames"):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+        for name in ("human_px", "human_indistinct_px", "human_left_px", "human_other_px", "object_px",
+                     "object_kept_px"):
+            getattr(self, name)[:] += getattr(other, name)
+        self.depth.counts += other.depth.counts
+        self.depth_region.counts += other.depth_region.counts
+        for name in ("human_case_psnr_region", "human_case_psnr_inpaint", "object_case_psnr"):
+            mine = getattr(self, name)
+            for code, values in getattr(other, name).items():
+                mine.setdefault(code, []).extend(values)
+        self.human_legend = self.human_legend or dict(other.human_legend)
+        self.object_legend = self.object_legend or dict(other.object_legend)
+
+    @staticmethod
+    def _append_case_psnr(into: dict[int, list[float]], codes: np.ndarray, sq_err: np.ndarray) -> None:
+        """One PSNR per case code present in this frame (averaged over frames later, like psnr_region_db)."""
+        n = _codes_bincount(codes)
+        sse = _codes_bincount(codes, weights=sq_err.astype(np.float64))
+        for c in np.flatnonzero(n):
+            into.setdefault(int(c), []).append(_psnr_from_sse(float(sse[c]), 3 * int(n[c])))
+
+    def summary(self) -> dict[str, Any]:
+        """The report's keys (``psnr_db``, ``psnr_region_db``, ``ssim``, ``robot_iou``, ``depth_median_mm``,
+        ``human_left_frac``, ``object_kept_frac``, ..., and ``cases``). Metrics the ground truth cannot
+        give are NaN (fractions) or None (pixel counts, case tables)."""
 
         def mean(v: list[float]) -> float:
             return float(np.nanmean(v)) if v else float("nan")
 
-        return {
+        out: dict[str, Any] = {
             "frames": self.frames,
             "psnr_db": mean(self.psnr_whole),
             "psnr_region_db": mean(self.psnr_region),
+            "psnr_inpaint_db": mean(self.psnr_inpaint),
             "ssim": mean(self.ssim_whole),
             "ssim_region": mean(self.ssim_region),
             "psnr_robot_db": mean(self.psnr_robot),
@@ -164,15 +366,47 @@ class FidelityAccumulator:
             "depth_region_p95_mm": self.depth_region.percentile(95),
             "depth_valid_px": self.depth.n,
         }
+        human, obj = self.human_frames > 0, self.object_frames > 0
+        distinct = self.human_px - self.human_indistinct_px
+        out |= {
+            "human_left_frac": _frac(int(self.human_left_px.sum()), int(distinct.sum())) if human else float("nan"),
+            "human_px": int(self.human_px.sum()) if human else None,
+            "human_indistinct_px": int(self.human_indistinct_px.sum()) if human else None,
+            "human_left_px": int(self.human_left_px.sum()) if human else None,
+            "human_other_px": int(self.human_other_px.sum()) if human else None,
+            "object_kept_frac": _frac(int(self.object_kept_px.sum()), int(self.object_px.sum())) if obj
+            else float("nan"),
+            "object_px": int(self.object_px.sum()) if obj else None,
+            "object_kept_px": int(self.object_kept_px.sum()) if obj else None,
+        }
+        cases: dict[str, Any] = {"human": None, "object": None}
+        if human:
+            cases["human"] = {
+                name: {"code": c, "human_left_frac": _frac(int(self.human_left_px[c]), int(distinct[c])),
+                       "psnr_region_db": mean(self.human_case_psnr_region.get(c, [])),
+                       "psnr_inpaint_db": mean(self.human_case_psnr_inpaint.get(c, [])),
+                       "px": int(self.human_px[c]), "indistinct_px": int(self.human_indistinct_px[c]),
+                       "left_px": int(self.human_left_px[c]), "other_px": int(self.human_other_px[c])}
+                for name, c in _case_names(self.human_legend, self.human_px)}
+        if obj:
+            cases["object"] = {
+                name: {"code": c, "object_kept_frac": _frac(int(self.object_kept_px[c]), int(self.object_px[c])),
+                       "psnr_object_db": mean(self.object_case_psnr.get(c, [])),
+                       "px": int(self.object_px[c]), "kept_px": int(self.object_kept_px[c])}
+                for name, c in _case_names(self.object_legend, self.object_px)}
+        out["cases"] = cases
+        return out
 
 
 TARGETS: dict[str, tuple[str, float]] = {
     "psnr_db": (">=", 30.0),
-    "psnr_region_db": (">=", 25.0),
+    "psnr_region_db": (">=", 28.0),
     "robot_iou": (">=", 0.97),
     "depth_median_mm": ("<=", 5.0),
+    "human_left_frac": ("<=", 0.001),
+    "object_kept_frac": (">=", 0.99),
 }
-"""The issue's targets (key -> comparison, threshold)."""
+"""The issue's targets (key -> comparison, threshold); the human/object ones apply to each case as well."""
 
 
 def temporal_flicker(frames: np.ndarray, masks: np.ndarray, indices: Sequence[int] | None = None) -> float:
