@@ -309,6 +309,7 @@ class _GtAccumulator:
     human_case: list[np.ndarray] = field(default_factory=list)
     object_case: list[np.ndarray] = field(default_factory=list)
     recorded_rgb: list[np.ndarray] = field(default_factory=list)
+    hidden_object: list[np.ndarray] = field(default_factory=list)
     held_near_human: int = 0  # frames whose held-object pixels are within HELD_NEAR_PX of human pixels
     held_near_arm: int = 0  # ... of the operator's arms' pixels (skin, sleeves; not the exoskeleton)
     held_gap_m: list[float] = field(default_factory=list)  # per such frame: depth gap across the meeting
@@ -330,6 +331,7 @@ class _GtAccumulator:
             "object_case": object_case,
             "object_mask": object_case > 0,
             "recorded_rgb": np.stack(self.recorded_rgb),
+            "hidden_object_mask": np.stack(self.hidden_object),
             "task": np.array(self.slot.task),
             "source": np.array(self.label),
         })
@@ -535,6 +537,9 @@ class SampleGenerator:
                 acc.human_case.append(rec.human_case)
                 acc.object_case.append(object_case)
                 acc.recorded_rgb.append(rec.rgb)
+                # an object the robot frame shows where the recording shows the operator: no adaptor can
+                # know it from this frame (the fidelity tool keeps it out of human_left_frac)
+                acc.hidden_object.append((self.renderer.object_index(robot.part_id) >= 0) & rec.human_mask)
                 acc.held_near_human += meets[0]
                 acc.held_near_arm += meets[1]
                 if meets[2] is not None:
@@ -640,6 +645,8 @@ def generate_sample(out_dir: str | Path, seed: int = 0, n_episodes: int | None =
                            "sliding to the bottom edge) of object pixels seen in BOTH the robot-domain frame and "
                            "the recorded frame (the same object; not hidden by robot, person or exoskeleton)",
             "object_mask": "object_case > 0",
+            "hidden_object_mask": "bool per pixel: an object in the robot frame where the recorded frame shows the "
+                                  "operator or exoskeleton (hidden in the recording; not recoverable from the frame)",
             "recorded_rgb": "the recorded (human-domain) frame as rendered, before the sensor model (no blur, "
                             "no noise, no JPEG)",
             "per_episode": "episodes[k].human_case_pixels / object_case_pixels: pixels summed over frames and "

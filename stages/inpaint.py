@@ -14,6 +14,10 @@ visible, tried in this order:
    (a static part of the exoskeleton, its base, hides the same pixels in every frame, and
    re-inpainting them each frame would cost tens of milliseconds for the same answer).
 
+Only *still* pixels are learned (:class:`DepthStability`: the depth stayed put for a few frames):
+an object carried or pushed across a pixel is not the scene behind it, and learning it would paint
+a ghost of it wherever a person later covers its path.
+
 A candidate is accepted only if its depth agrees with the frame: the filled surface must lie behind
 whatever occludes it now (``candidate depth >= current depth - tolerance``). A candidate closer to
 the camera than the hand covering the pixel cannot be what is behind the hand (it was an object that
@@ -60,6 +64,8 @@ class InpaintConfig:
     average_depth_frames: the background *depth* behind the human is a moving average over about
         this many agreeing observations (restarted when the surface changes), not the last single
         noisy reading: a filled pixel is an estimate, so it should be the best one (<= 1: last reading).
+    still_frames: a pixel is learned as background only once its depth has stayed within the depth
+        tolerance for this many frames (0: learn every visible pixel), so moving objects leave no ghosts.
     """
 
     depth_tol_mm: float = 20.0
@@ -68,6 +74,7 @@ class InpaintConfig:
     spatial: Literal["telea", "ns"] = "telea"
     spatial_radius_px: int = 3
     average_depth_frames: int = 16
+    still_frames: int = 3
 
 
 @dataclass
@@ -84,6 +91,43 @@ class Inpainter(Protocol):
     (callers may hold a result while later frames are inpainted, e.g. while a refine batch fills)."""
 
     def __call__(self, rgb: np.ndarray, depth_mm: np.ndarray, mask: np.ndarray) -> InpaintResult: ...
+
+
+class DepthStability:
+    """How many frames each pixel's depth has stayed put: within ``tol_mm + tol_frac * z`` of the
+    previous frame's (two invalid readings in a row count as still: nothing known moved there).
+    One (H, W) image of state; call :meth:`update` on the frames in order."""
+
+    def __init__(self, height: int, width: int, tol_mm: float, tol_frac: float) -> None:
+        self.tol_mm, self.tol_frac = float(tol_mm), float(tol_frac)
+        self._prev = np.zeros((height, width), dtype=np.uint16)
+        self._count = np.zeros((height, width), dtype=np.uint8)
+        self._first = True
+
+    def update(self, depth_mm: np.ndarray) -> np.ndarray:
+        """Frames (H, W) uint8 (saturating at 255) this pixel has been still, this frame included
+        (0 = it moved now; the first frame counts as still for every pixel)."""
+        d = np.ascontiguousarray(depth_mm, dtype=np.uint16)
+        if self._first:
+            self._first = False
+            self._count[:] = 1
+        else:
+            tol = cv2.addWeighted(d, self.tol_frac, d, 0.0, self.tol_mm, dtype=cv2.CV_16U)
+            moved = cv2.compare(cv2.absdiff(d, self._prev), tol, cv2.CMP_GT)
+            moved |= cv2.compare(d, 0, cv2.CMP_EQ) ^ cv2.compare(self._prev, 0, cv2.CMP_EQ)  # appeared/vanished
+            cv2.add(self._count, 1, dst=self._count)  # saturating
+            np.copyto(self._count, 0, where=moved > 0)
+        np.copyto(self._prev, d)
+        return self._count
+
+
+def learnable(mask: np.ndarray, margin_px: int, still: np.ndarray | None, still_frames: int) -> np.ndarray:
+    """Pixels trusted as background observations: outside the mask grown by ``margin_px`` and, with
+    ``still`` (:meth:`DepthStability.update`), still for at least ``still_frames`` frames."""
+    out = visible_for_learning(mask, margin_px)
+    if still is not None and still_frames > 1:
+        out &= still >= still_frames
+    return out
 
 
 def visible_for_learning(mask: np.ndarray, margin_px: int) -> np.ndarray:
@@ -143,6 +187,8 @@ class TemporalInpainter:
         self._spatial_rgb = np.zeros((height, width, 3), dtype=np.uint8)
         self._spatial_done = np.zeros((height, width), dtype=bool)
         self._depth_avg = None
+        self._still = (DepthStability(height, width, self.config.depth_tol_mm, self.config.depth_tol_frac)
+                       if self.config.still_frames > 1 else None)
         if self.config.average_depth_frames > 1:
             from stages.depth_adapt import TemporalDepthFilter
 
@@ -168,7 +214,8 @@ class TemporalInpainter:
         rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
         depth_mm = np.ascontiguousarray(depth_mm, dtype=np.uint16)
         mask = np.ascontiguousarray(mask, dtype=bool)
-        visible = visible_for_learning(mask, cfg.observe_margin_px)
+        still = None if self._still is None else self._still.update(depth_mm)
+        visible = learnable(mask, cfg.observe_margin_px, still, cfg.still_frames)
         copy_where(self._past_rgb, rgb, visible)
         if self._depth_avg is not None:
             self._depth_avg.update(depth_mm, visible)

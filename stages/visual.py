@@ -30,6 +30,7 @@ import numpy as np
 
 from schemas.episode import IngestedEpisode, VisualEpisode
 from schemas.errors import InputError
+from stages.camera_match import CameraMatchConfig, CameraMatcher, CameraModel, estimate_camera_model
 from stages.depth_adapt import (
     DepthConfig,
     ReferenceScene,
@@ -38,7 +39,7 @@ from stages.depth_adapt import (
     episode_reference_depth,
     robot_in_front,
 )
-from stages.inpaint import FirstSeen, InpaintConfig, make_inpainter, visible_for_learning
+from stages.inpaint import DepthStability, FirstSeen, InpaintConfig, learnable, make_inpainter
 from stages.masks import (
     HumanMasker,
     MaskConfig,
@@ -71,6 +72,9 @@ class VisualConfig:
     background_samples: frames used for the static background depth (bounded memory);
         background_quantile: which order statistic of them is "behind the human" (see
         :func:`stages.masks.static_background_depth`).
+    camera_match: the pasted robot gets the recording camera's noise, blur, depth noise and silhouette
+        holes, estimated from the episode (:mod:`stages.camera_match`; ``camera_match.enabled=false``
+        turns it off, ``camera_match.color`` / ``camera_match.depth`` each half).
     seed_links: exoskeleton links the hands hold (the handle is on ``link7`` of the builtin AirExo-2);
         hands/arms are grown from there. grip_links: its gripper fingers (a held object near them
         is protected from the mask); links missing from the URDF are ignored.
@@ -81,6 +85,7 @@ class VisualConfig:
     overlay: OverlayConfig = field(default_factory=OverlayConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
     controlnet: ControlNetConfig = field(default_factory=ControlNetConfig)
+    camera_match: CameraMatchConfig = field(default_factory=CameraMatchConfig)
     refine: str = "harmonise"
     segmenter: str = "none"
     inpainter: str = "temporal"
@@ -91,7 +96,7 @@ class VisualConfig:
     grip_links: tuple[str, ...] = ("left_finger", "right_finger")
 
     _NESTED = {"masks": MaskConfig, "inpaint": InpaintConfig, "overlay": OverlayConfig, "depth": DepthConfig,
-               "controlnet": ControlNetConfig}
+               "controlnet": ControlNetConfig, "camera_match": CameraMatchConfig}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any] | None) -> VisualConfig:
@@ -251,6 +256,8 @@ def compute_masks(
     masker = HumanMasker(bg, fx, config.masks, segmenter, support=support,
                          K=None if scene is None else scene.K)
     first = FirstSeen(h, w)
+    icfg = config.inpaint
+    still = DepthStability(h, w, icfg.depth_tol_mm, icfg.depth_tol_frac) if icfg.still_frames > 1 else None
     for i in range(n):
         with prof.stage("render_exo"):
             exo = cache.pop(i) if i in cache else renders.exo(i)
@@ -260,7 +267,8 @@ def compute_masks(
             if uncertain_out is not None and m.uncertain is not None:
                 uncertain_out[i] = m.uncertain
         with prof.stage("inpaint"):
-            first.observe(rgb[i], depth_mm[i], visible_for_learning(m.human, config.inpaint.observe_margin_px))
+            moving = None if still is None else still.update(depth_mm[i])
+            first.observe(rgb[i], depth_mm[i], learnable(m.human, icfg.observe_margin_px, moving, icfg.still_frames))
     return first
 
 
@@ -286,12 +294,14 @@ def iter_adapted(
     config: VisualConfig,
     profile: Profile | None = None,
     frame_keep: np.ndarray | None = None,
+    camera_model: CameraModel | None = None,
 ) -> Iterator[AdaptedFrame]:
-    """Pass B, frame by frame: inpaint, refine, z-test composite, adapt depth.
+    """Pass B, frame by frame: inpaint, refine, z-test composite, adapt depth, camera-match the robot.
 
     Frames go to the refiner in runs of its ``batch_size`` (1 for the classical refiners);
     ``frame_keep`` (N,) bool marks the frames the dataset will keep (a learned refiner generates
-    only those); None = all.
+    only those); None = all. ``camera_model``: the recording camera (estimated here from the
+    frames when None and ``config.camera_match.enabled``).
     """
     prof = profile or Profile()
     n, h, w = depth_mm.shape
@@ -308,6 +318,13 @@ def iter_adapted(
         raise ValueError(f"frame_keep has shape {keep.shape}, expected ({n},)")
     denoise = (TemporalDepthFilter(h, w, config.depth.denoise_frames, config.depth.denoise_sigma_per_m2)
                if config.depth.denoise else None)
+    matcher = None
+    if config.camera_match.enabled and n:
+        if camera_model is None:
+            with prof.stage("camera_estimate"):
+                camera_model = estimate_camera_model(rgb, depth_mm, human_mask, config.camera_match)
+        # a denoised scene beside a noisy robot would be a new give-away: the robot's depth noise follows
+        matcher = CameraMatcher(camera_model, config.camera_match, depth_noise=not config.depth.denoise)
     ep_ref = None
     if config.depth_fill == "reference":
         ep_ref = episode_reference_depth(depth_mm[0], human_mask[0], reference.depth_mm if reference else None)
@@ -320,6 +337,9 @@ def iter_adapted(
         for p, rr in zip(pending, robot_rgb, strict=True):
             with prof.stage("overlay"):
                 out_rgb = composite_visible(p.inpainted_rgb, rr, p.visible, config.overlay.feather_px)
+            if matcher is not None:
+                with prof.stage("camera_match"):
+                    out_rgb = matcher.rgb(out_rgb, p.visible, p.index)
             prof.frames += 1
             yield AdaptedFrame(p.index, out_rgb, p.depth_mm, p.human_mask, p.visible, p.inpainted_rgb)
 
@@ -337,6 +357,9 @@ def iter_adapted(
             if not config.depth.robot_over_invalid:  # colour still shows the robot over depth holes
                 scene = np.where(mask, background, recorded)
                 visible = robot_in_front(robot.depth_m, scene, config.depth.robot_margin_mm)
+        if matcher is not None:
+            with prof.stage("camera_match"):
+                out_depth = matcher.depth(out_depth, visible, i)
         pending.append(_Pending(i, mask, inp.rgb, robot, out_depth, visible))
         if len(pending) == batch_size:
             yield from flush(pending)
@@ -386,7 +409,13 @@ def adapt_visual(
         close = getattr(segmenter, "close", None)
         if close is not None:
             close()
-    for fr in iter_adapted(rgb, depth_mm, out.human_mask, first, renders, reference, cfg, profile, frame_keep):
+    camera_model = None
+    if cfg.camera_match.enabled:
+        with (profile or Profile()).stage("camera_estimate"):
+            camera_model = estimate_camera_model(rgb, depth_mm, out.human_mask, cfg.camera_match)
+        out.camera_model = camera_model.to_dict()  # for the run report
+    for fr in iter_adapted(rgb, depth_mm, out.human_mask, first, renders, reference, cfg, profile, frame_keep,
+                           camera_model):
         out.rgb[fr.index] = fr.rgb
         out.depth_mm[fr.index] = fr.depth_mm
         out.robot_mask[fr.index] = fr.robot_mask

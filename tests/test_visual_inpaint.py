@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.inpaint import FillSource, FirstSeen, InpaintConfig, TemporalInpainter, spatial_inpaint
+from stages.inpaint import (
+    DepthStability,
+    FillSource,
+    FirstSeen,
+    InpaintConfig,
+    TemporalInpainter,
+    spatial_inpaint,
+)
 
 H, W, N = 40, 64, 12
 
@@ -113,7 +120,8 @@ def test_torchscript_inpainter_backend_runs_a_local_model(tmp_path) -> None:
     path = tmp_path / "grey.pt"
     torch.jit.script(Grey()).save(str(path))
     rgb, depth, mask = _occluded_video()
-    inp = make_inpainter(f"torchscript:{path}", H, W, InpaintConfig(observe_margin_px=0))
+    # still_frames=0: learn every uncovered pixel at once (3 frames are too few to wait for stillness)
+    inp = make_inpainter(f"torchscript:{path}", H, W, InpaintConfig(observe_margin_px=0, still_frames=0))
     for t in range(3):
         res = inp(rgb[t], depth[t], mask[t])
         assert (res.rgb[mask[t]] == 128).all()
@@ -137,3 +145,41 @@ def test_unknown_or_missing_backends_are_input_errors(tmp_path) -> None:
     with pytest.raises(InputError):
         make_segmenter("bogus")
     assert make_segmenter("none") is None
+
+
+def test_a_moving_object_leaves_no_ghost() -> None:
+    """A toy carried across the table (in front of it, never masked), then a forearm covers its path: the
+    forearm is filled with the table, not with the toy seen there a few frames before."""
+    bg_rgb, bg_depth = _background()
+    n = 10
+    rgb = np.repeat(bg_rgb[None], n, axis=0)
+    depth = np.repeat(bg_depth[None], n, axis=0)
+    mask = np.zeros((n, H, W), bool)
+    for t in range(6):  # the toy moves 6 px a frame along rows 10..20
+        x0 = 6 * t
+        rgb[t, 10:20, x0:x0 + 6] = (0, 0, 255)
+        depth[t, 10:20, x0:x0 + 6] = 900
+    for t in range(6, n):  # then the forearm lies over the toy's path
+        mask[t, 8:22, :] = True
+        rgb[t, mask[t]] = (255, 200, 150)
+        depth[t, mask[t]] = 500
+    inp = TemporalInpainter(H, W, InpaintConfig(observe_margin_px=0))
+    for t in range(n):
+        res = inp(rgb[t], depth[t], mask[t])
+    path = np.zeros((H, W), bool)
+    path[10:20, 0:36] = True
+    assert not (res.rgb[path] == (0, 0, 255)).all(axis=-1).any()  # no ghost of the toy
+    # with every visible pixel learned (the old behaviour) the toy's last visits paint the path
+    ghosting = TemporalInpainter(H, W, InpaintConfig(observe_margin_px=0, still_frames=0))
+    for t in range(n):
+        res = ghosting(rgb[t], depth[t], mask[t])
+    last = np.zeros((H, W), bool)
+    last[10:20, 30:36] = True  # where the toy was when the forearm came
+    assert (res.rgb[last] == (0, 0, 255)).all(axis=-1).all()
+
+
+def test_depth_stability_counts_still_frames() -> None:
+    s = DepthStability(1, 3, tol_mm=20.0, tol_frac=0.0)
+    assert s.update(np.array([[1000, 1000, 0]], np.uint16)).tolist() == [[1, 1, 1]]
+    assert s.update(np.array([[1015, 1100, 0]], np.uint16)).tolist() == [[2, 0, 2]]  # noise / moved / no reading
+    assert s.update(np.array([[1010, 1100, 900]], np.uint16)).tolist() == [[3, 1, 0]]  # a reading appears
