@@ -27,7 +27,8 @@ _INGEST_CODE = ("stages.ingest", "stages._mcap_source", "stages._mcap_decode", "
                 "kinematics.mapping")
 _POSE_CODE = ("stages.encoder_to_pose", "kinematics.chain", "kinematics.mapping", "kinematics.urdf")
 _VISUAL_CODE = ("stages.visual", "stages.masks", "stages.inpaint", "stages.overlay", "stages.refine",
-                "stages.depth_adapt", "render.renderer", "render.urdf_visuals", "render.diffusion", "kinematics.chain")
+                "stages.depth_adapt", "stages.camera_match", "render.renderer", "render.urdf_visuals",
+                "render.diffusion", "kinematics.chain")
 
 
 # ── per-process resources (built once per worker, not per episode) ──

@@ -257,6 +257,8 @@ class EpisodeSink:
 
             kept = np.flatnonzero(verdict.frame_keep) if verdict is not None else None
             rec.robot_flicker = round(temporal_flicker(visual.rgb, visual.robot_mask, kept), 3)
+        if visual is not None:
+            rec.camera_model = getattr(visual, "camera_model", None)
         uncertain = getattr(visual, "uncertain_mask", None)
         if uncertain is not None and len(uncertain) == ingested.n_frames:
             rec.uncertain = uncertain_summary(uncertain)

@@ -65,6 +65,7 @@ class VisualEpisode:
     depth_mm: np.ndarray  # (N, H, W) uint16, 0 = invalid
     human_mask: np.ndarray | None = None  # (N, H, W) bool, human + exoskeleton region (QA, fidelity)
     robot_mask: np.ndarray | None = None  # (N, H, W) bool, visible robot pixels after the z-test
+    camera_model: dict[str, Any] | None = None  # stages.camera_match.CameraModel.to_dict() (run report)
     uncertain_mask: np.ndarray | None = None  # (N, H, W) bool, kept foreground the masks were unsure of (QA)
 
 
