@@ -1,7 +1,9 @@
 """``python -m fidelity DATASET_DIR CONVERTED_DATASET [--out outputs/fidelity.json]``: the fidelity table.
 
 Writes the metrics (:meth:`fidelity.metrics.FidelityAccumulator.summary`) with ``met`` (target key ->
-bool, null without a value) and ``episodes``. Several scenes in one file, converting first where needed:
+bool, null without a value) and ``episodes``. ``psnr_region_db`` is the PSNR where the human/exoskeleton
+was and the robot is not (the former ``psnr_inpaint_db``); the former ``psnr_region_db`` (the whole
+human/exoskeleton region) is ``psnr_human_db``. Several scenes in one file, converting first where needed:
 ``python -m fidelity.suite`` (``make fidelity``).
 """
 
@@ -19,21 +21,25 @@ from schemas.errors import InputError
 
 ROWS = (
     ("psnr_db", "PSNR, whole image", "dB", "{:.2f}"),
-    ("psnr_region_db", "PSNR, human/exo region", "dB", "{:.2f}"),
+    ("psnr_region_db", "PSNR, human/exo minus robot", "dB", "{:.2f}"),
+    ("psnr_human_db", "PSNR, all human/exo px *", "dB", "{:.2f}"),
     ("psnr_robot_db", "PSNR, true robot pixels", "dB", "{:.2f}"),
     ("ssim", "SSIM, whole image", "", "{:.4f}"),
-    ("ssim_region", "SSIM, human/exo region", "", "{:.4f}"),
+    ("ssim_region", "SSIM, all human/exo px", "", "{:.4f}"),
     ("robot_iou", "robot silhouette IoU", "", "{:.4f}"),
     ("depth_median_mm", "depth error, median", "mm", "{:.1f}"),
     ("depth_p95_mm", "depth error, 95th percentile", "mm", "{:.1f}"),
-    ("depth_region_median_mm", "depth error in region, median", "mm", "{:.1f}"),
-    ("depth_region_p95_mm", "depth error in region, p95", "mm", "{:.1f}"),
-    ("psnr_inpaint_db", "PSNR, human/exo minus robot", "dB", "{:.2f}"),
+    ("depth_region_median_mm", "depth error, human/exo, median", "mm", "{:.1f}"),
+    ("depth_region_p95_mm", "depth error, human/exo, p95", "mm", "{:.1f}"),
     ("human_left_frac", "human pixels left", "", "{:.5f}"),
     ("human_indistinct_px", "human pixels indistinct", "px", "{:d}"),
     ("human_other_px", "human pixels now something else", "px", "{:d}"),
     ("object_kept_frac", "object pixels kept", "", "{:.4f}"),
+    ("object_kept_depth_px", "  of them kept by depth only", "px", "{:d}"),
 )
+RENAME_NOTE = ("* psnr_human_db is the former psnr_region_db (whole human/exo region); psnr_region_db is now\n"
+               "  human/exo minus the true robot (the issue's definition; the former psnr_inpaint_db)")
+"""Printed under the table: the keys were renamed, and old reports carry the old meanings."""
 CASE_ROWS = {"human": ("human_left_frac", "left", "{:.5f}"), "object": ("object_kept_frac", "kept", "{:.4f}")}
 """Per kind of case: the fraction shown per case in the table (and judged against its target)."""
 
@@ -59,6 +65,7 @@ def format_table(result: dict) -> str:
         key, word, fmt = CASE_ROWS[kind]
         for name, case in (cases or {}).items():
             lines.append(_row(f"  {kind} {word}: {name}", key, case.get(key), "", fmt) + f"  ({case['px']} px)")
+    lines.append(RENAME_NOTE)
     lines.append(f"{result.get('frames', 0)} frames over {len(result.get('episodes', []))} episodes")
     return "\n".join(lines)
 

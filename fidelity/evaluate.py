@@ -5,7 +5,9 @@ with ``joints`` (N, 8 * arms), ``robot_rgb`` (N, H, W, 3), ``robot_depth_mm`` (N
 ``robot_mask`` and ``human_mask`` (N, H, W) at every recorded colour frame; newer ground truth adds
 ``recorded_rgb`` (N, H, W, 3, the clean recorded frame), ``human_case`` and ``object_case`` (N, H, W)
 uint8 codes named by ``ground_truth/info.json`` ``human_cases`` / ``object_cases`` (name -> code), which
-give ``human_left_frac`` / ``object_kept_frac`` and the per-case table (null without them).
+give ``human_left_frac`` / ``object_kept_frac`` and the per-case table (null without them). The converted
+dataset's depth video is decoded with its colour, so ``object_kept_frac`` can judge an object pixel by its
+depth too (:mod:`fidelity.metrics`).
 
 Matching: converted episode ``i`` is the ``i``-th ground-truth episode that has frames (filtering
 may drop episodes; then they are matched by joints instead). Within an episode, converted frames are
@@ -31,7 +33,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from fidelity.metrics import FidelityAccumulator
+from fidelity.metrics import DEPTH_NOISE_MIN_PX, DEPTH_NOISE_WINDOW_MM, FidelityAccumulator, depth_noise_k
 from schemas.episode import VisualEpisode
 from schemas.errors import InputError
 
@@ -39,9 +41,9 @@ DECODE_CHUNK = 64
 """Frames decoded at a time (bounded memory on long episodes)."""
 ROBOT_DEPTH_TOL_MM = 2
 """Adapted depth within this of the rendered robot depth: the pixel shows the robot (noise-free robot depth)."""
-ROBOT_NOISE_WINDOW_MM = 60
+ROBOT_NOISE_WINDOW_MM = DEPTH_NOISE_WINDOW_MM
 """Residuals adapted - rendered within this feed the per-frame robot depth noise estimate."""
-ROBOT_NOISE_MIN_PX = 200
+ROBOT_NOISE_MIN_PX = DEPTH_NOISE_MIN_PX
 """Fewer such pixels: no estimate (exact test)."""
 ROBOT_NOISE_SIGMAS = 4.0
 """Tolerance in estimated noise sigmas: a noisy robot pixel fails it about once in 16,000."""
@@ -238,12 +240,10 @@ def visible_robot(
     rendered = r > 0
     a = adapted_depth_mm.astype(np.int32)
     resid = a - r
-    z2 = (r.astype(np.float32) / 1000.0) ** 2
-    near = rendered & (a > 0) & (np.abs(resid) <= ROBOT_NOISE_WINDOW_MM)
-    k = 0.0
-    if np.count_nonzero(near) >= ROBOT_NOISE_MIN_PX:
-        # |n| / z^2 for n ~ N(0, (k z^2)^2): its median is 0.6745 k
-        k = float(np.median(np.abs(resid[near]) / z2[near])) / 0.6745
+    z_m = r.astype(np.float32) / 1000.0
+    z2 = z_m**2
+    pool = rendered & (a > 0)
+    k = depth_noise_k(resid[pool], z_m[pool], ROBOT_NOISE_WINDOW_MM, ROBOT_NOISE_MIN_PX)
     tol = np.maximum(float(tol_mm), ROBOT_NOISE_SIGMAS * k * z2)
     visible = rendered & (a > 0) & (np.abs(resid) <= tol)
     holes = rendered & (a == 0)

@@ -1,12 +1,18 @@
 """Image and depth fidelity metrics, per frame and accumulated over a dataset.
 
-* PSNR (dB) of the adapted colour frame against the true robot-domain frame, over the whole image
-  and inside the human/exoskeleton region (where the adaptor had to invent content);
+* PSNR (dB) of the adapted colour frame against the true robot-domain frame: ``psnr_db`` over the whole
+  image; ``psnr_region_db`` (the issue's definition) over the pixels where the human/exoskeleton was and
+  the robot is not (true ``human_mask & ~robot_mask``: what the adaptor had to invent);
+  ``psnr_human_db`` over the whole human/exoskeleton region, the true robot's overlap included;
+  ``psnr_robot_db`` over the true robot. Renamed: ``psnr_human_db`` is what ``psnr_region_db`` used to
+  be, and ``psnr_region_db`` is the former ``psnr_inpaint_db`` (that key is gone, no alias: one number
+  under two names would invite comparing them);
 * SSIM (Wang et al. 2004: 11x11 Gaussian window, sigma 1.5, on the luma channel), whole image and
-  inside the region;
+  (``ssim_region``) over the whole human/exoskeleton region, robot overlap included (unchanged);
 * robot silhouette IoU, accumulated over all frames (sum of intersections / sum of unions);
 * depth error |adapted - true| (mm) over pixels valid (non-zero) in both, as an exact integer
-  histogram, so the median and 95th percentile over millions of pixels need O(1) memory;
+  histogram, so the median and 95th percentile over millions of pixels need O(1) memory
+  (``depth_region_*``: inside the whole human/exoskeleton region);
 * temporal flicker of a refined robot (:func:`temporal_flicker`);
 * when the ground truth has them (``recorded_rgb``, ``human_case``, ``object_case``), whether the human
   was removed and the objects kept, in total and per scene case. Pixels are compared by their distance
@@ -24,9 +30,14 @@
     off that line (``human_other_px``: inpainted with something that is neither, e.g. another object's
     colour) is wrong content, which the PSNRs measure, not the human left behind;
   - ``object_kept_frac``: over the true object pixels that are not true robot pixels, the fraction
-    within :data:`OBJECT_KEPT_DIST` of the truth;
-  - ``psnr_inpaint_db``: PSNR over the human/exoskeleton pixels that are not true robot pixels (what
-    the adaptor had to invent; ``psnr_region_db`` also counts the overlap with the true robot).
+    *kept*: colour within :data:`OBJECT_KEPT_DIST` of the truth, OR (with the adapted depth) depth within
+    the frame's noise tolerance of the true depth (:func:`object_depth_tol_mm`). The colour test alone
+    fails where the camera's optics blur the object's rim into its surroundings (the truth is sharp),
+    though the adaptor passed those pixels through untouched; their depth still reads the object. An
+    erased object (inpainted with what is behind it) has the wrong colour and the background's depth,
+    so it still fails, except where the background lies within the tolerance of the object's surface
+    (e.g. the bottom rim of an object standing on the table). A depth hole (0) is never kept by depth.
+    ``object_kept_depth_px``: pixels kept by depth only.
 """
 
 from __future__ import annotations
@@ -63,6 +74,18 @@ _YCBCR = np.array([[0.299, 0.587, 0.114], [-0.168736, -0.331264, 0.5], [0.5, -0.
 """BT.601 RGB -> (Y, Cb, Cr) without the chroma offset (distances do not need it)."""
 N_CASE_CODES = 256
 """Case codes are uint8."""
+DEPTH_NOISE_WINDOW_MM = 60
+"""Residuals |adapted - true| within this feed a per-frame depth noise estimate (:func:`depth_noise_k`); the
+rest (occlusions, other surfaces) are not noise."""
+DEPTH_NOISE_MIN_PX = 200
+"""Fewer residuals in the window: no estimate (k = 0, the exact test)."""
+OBJECT_DEPTH_SIGMAS = 3.0
+"""Object depth tolerance in estimated noise sigmas (:func:`object_depth_tol_mm`). Only pixels whose colour
+failed consult it, a few percent of an object (its rim), so the 0.27 % of passed-through pixels that noise
+puts past 3 sigma cost ~1e-4 of ``object_kept_frac``; a wider tolerance would let more of an erased object's
+background pass as the object. On the hard sample k is 2.7 mm/m^2 (its sensor: 3), i.e. 12 mm at 1.2 m."""
+OBJECT_DEPTH_TOL_MIN_MM = 2
+"""Floor of the object depth tolerance (mm): the dataset's depth quantisation, as the robot silhouette's."""
 
 
 def _sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -92,6 +115,35 @@ def _sq_dist_f(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _psnr_from_sse(sse: float, n_values: int) -> float:
     """PSNR (dB, peak 255) from a sum of squared errors over ``n_values`` channel values (capped)."""
     return PSNR_CAP_DB if sse == 0 else min(PSNR_CAP_DB, 10.0 * math.log10(255.0**2 * n_values / sse))
+
+
+def depth_noise_k(resid_mm: np.ndarray, z_m: np.ndarray, window_mm: float = DEPTH_NOISE_WINDOW_MM,
+                  min_px: int = DEPTH_NOISE_MIN_PX) -> float:
+    """k (mm / m^2) of depth noise with std ``k z^2`` from residuals ``resid_mm`` at depths ``z_m`` (1-D).
+
+    Stereo depth noise grows with z^2, so residuals are normalised by it; |n| / z^2 for n ~ N(0, (k z^2)^2)
+    has median 0.6745 k (a MAD: robust to the outliers, flying pixels and occlusions, inside the window).
+    0.0 (no noise: the exact test) with fewer than ``min_px`` residuals in the window.
+    """
+    near = np.abs(resid_mm) <= window_mm
+    if np.count_nonzero(near) < min_px:
+        return 0.0
+    return float(np.median(np.abs(resid_mm[near]) / (z_m[near] ** 2))) / 0.6745
+
+
+def object_depth_tol_mm(depth_mm: np.ndarray, true_depth_mm: np.ndarray, scene: np.ndarray) -> np.ndarray:
+    """(H, W) float32 tolerance (mm) within which an object pixel's adapted depth is the true one.
+
+    ``max(OBJECT_DEPTH_TOL_MIN_MM, OBJECT_DEPTH_SIGMAS * k z^2)`` at the true depth z, with k estimated
+    from this frame's ``scene`` pixels (what the adaptor passes through: not human, robot or object) valid
+    in both depths: the sensor noise the object's own passed-through depth carries.
+    """
+    a = depth_mm.astype(np.int32)
+    t = true_depth_mm.astype(np.int32)
+    pool = scene & (a > 0) & (t > 0)
+    z_m = t.astype(np.float32) / 1000.0
+    k = depth_noise_k((a - t)[pool], z_m[pool])
+    return np.maximum(float(OBJECT_DEPTH_TOL_MIN_MM), OBJECT_DEPTH_SIGMAS * k * z_m * z_m)
 
 
 def _frac(num: int, den: int) -> float:
@@ -197,8 +249,10 @@ class FidelityAccumulator:
 
     psnr_whole: list[float] = field(default_factory=list)
     psnr_region: list[float] = field(default_factory=list)
+    """Per frame: PSNR over human & ~robot (truth), the issue's region."""
+    psnr_human: list[float] = field(default_factory=list)
+    """Per frame: PSNR over the whole human/exoskeleton region (the former psnr_region)."""
     psnr_robot: list[float] = field(default_factory=list)
-    psnr_inpaint: list[float] = field(default_factory=list)
     ssim_whole: list[float] = field(default_factory=list)
     ssim_region: list[float] = field(default_factory=list)
     inter: int = 0
@@ -217,12 +271,16 @@ class FidelityAccumulator:
     human_other_px: np.ndarray = field(default_factory=_zeros)
     """Per case code: distinct pixels whose adapted colour is neither the human's nor the truth's."""
     human_case_psnr_region: dict[int, list[float]] = field(default_factory=dict)
-    human_case_psnr_inpaint: dict[int, list[float]] = field(default_factory=dict)
+    """Per case code: per-frame PSNR over the case's pixels that are not true robot pixels."""
+    human_case_psnr_human: dict[int, list[float]] = field(default_factory=dict)
+    """Per case code: per-frame PSNR over all the case's pixels."""
     object_frames: int = 0
     """Frames whose ground truth has ``object_case`` (else no object metrics)."""
     object_px: np.ndarray = field(default_factory=_zeros)
     """Per case code: true object pixels that are not true robot pixels."""
     object_kept_px: np.ndarray = field(default_factory=_zeros)
+    object_kept_depth_px: np.ndarray = field(default_factory=_zeros)
+    """Per case code: kept pixels whose colour failed and depth passed (blurred rims, mostly)."""
     object_case_psnr: dict[int, list[float]] = field(default_factory=dict)
     chroma_sigma_px: float = CHROMA_SIGMA_PX
 
@@ -243,20 +301,22 @@ class FidelityAccumulator:
         """One frame: adapted vs true colour, the true human/exo ``region``, robot masks and depths.
 
         ``robot_mask`` may be None (a dataset that does not carry it): IoU then skips the frame.
-        ``depth_mm`` may be None likewise (no depth feature). ``recorded_rgb`` (the clean recorded
-        frame) with ``human_case`` (H, W) uint8 codes gives the human metrics, ``object_case`` the
-        object ones; older ground truth has neither and those metrics stay empty.
+        ``depth_mm`` may be None likewise (no depth feature; objects are then judged by colour alone).
+        ``recorded_rgb`` (the clean recorded frame) with ``human_case`` (H, W) uint8 codes gives the
+        human metrics, ``object_case`` the object ones; older ground truth has neither and those metrics
+        stay empty.
         """
         self.frames += 1
         self.psnr_whole.append(psnr(rgb, true_rgb))
         s_map = ssim_map(rgb, true_rgb)
         self.ssim_whole.append(float(s_map.mean()))
         if region.any():
-            self.psnr_region.append(psnr(rgb, true_rgb, region))
+            self.psnr_human.append(psnr(rgb, true_rgb, region))
             self.ssim_region.append(float(s_map[region].mean()))
-        inpaint = region & ~true_robot_mask
-        if inpaint.any():
-            self.psnr_inpaint.append(psnr(rgb, true_rgb, inpaint))
+        # where the truth is the robot, the adapted pixel is the robot's (psnr_robot_db); the rest was invented
+        invented = region & ~true_robot_mask
+        if invented.any():
+            self.psnr_region.append(psnr(rgb, true_rgb, invented))
         if true_robot_mask.any():
             self.psnr_robot.append(psnr(rgb, true_rgb, true_robot_mask))
         if robot_mask is not None:
@@ -273,17 +333,18 @@ class FidelityAccumulator:
                 self._add_human(rgb, true_rgb, ycc, true_ycc, codec_space(recorded_rgb, sigma), human_case,
                                 true_robot_mask)
             if object_case is not None:
-                self._add_object(rgb, true_rgb, ycc, true_ycc, object_case, true_robot_mask)
+                self._add_object(rgb, true_rgb, ycc, true_ycc, object_case, true_robot_mask, region, depth_mm,
+                                 true_depth_mm)
 
     def _add_human(self, rgb: np.ndarray, true_rgb: np.ndarray, ycc: np.ndarray, true_ycc: np.ndarray,
                    recorded_ycc: np.ndarray, human_case: np.ndarray, true_robot_mask: np.ndarray) -> None:
         """Human metrics of one frame (``*_ycc``: :func:`codec_space` of the adapted, true and recorded frames)."""
         self.human_frames += 1
         in_human = human_case > 0
-        # per-case PSNR over the whole case region, robot overlap included (as psnr_region_db)
+        # per-case PSNR over the whole case region, robot overlap included (as psnr_human_db)
         codes_all = human_case[in_human]
         err_all = _sq_dist(rgb[in_human], true_rgb[in_human])
-        self._append_case_psnr(self.human_case_psnr_region, codes_all, err_all)
+        self._append_case_psnr(self.human_case_psnr_human, codes_all, err_all)
         # the rest only where the truth is not the robot: there the robot must cover the human anyway,
         # and the adapted pixel is the robot's, judged by robot_iou / psnr_robot_db
         pool = in_human & ~true_robot_mask
@@ -303,32 +364,42 @@ class FidelityAccumulator:
         self.human_indistinct_px += _codes_bincount(codes[~distinct])
         self.human_left_px += _codes_bincount(codes[left])
         self.human_other_px += _codes_bincount(codes[distinct & ~on_line])
-        self._append_case_psnr(self.human_case_psnr_inpaint, codes, err_true)
+        self._append_case_psnr(self.human_case_psnr_region, codes, err_true)
 
     def _add_object(self, rgb: np.ndarray, true_rgb: np.ndarray, ycc: np.ndarray, true_ycc: np.ndarray,
-                    object_case: np.ndarray, true_robot_mask: np.ndarray) -> None:
-        """Object metrics of one frame (``*_ycc`` as in :meth:`_add_human`)."""
+                    object_case: np.ndarray, true_robot_mask: np.ndarray, region: np.ndarray,
+                    depth_mm: np.ndarray | None, true_depth_mm: np.ndarray) -> None:
+        """Object metrics of one frame (``*_ycc`` as in :meth:`_add_human`; ``region``: the true human)."""
         self.object_frames += 1
+        in_object = object_case > 0
         # a true robot pixel in front of an object is the robot's to get right, not the object's
-        pool = (object_case > 0) & ~true_robot_mask
+        pool = in_object & ~true_robot_mask
         codes = object_case[pool]
         kept = _sq_dist_f(ycc[pool], true_ycc[pool]) <= OBJECT_KEPT_DIST**2
+        by_depth = np.zeros_like(kept)
+        if depth_mm is not None and not kept.all():
+            tol = object_depth_tol_mm(depth_mm, true_depth_mm, ~(region | true_robot_mask | in_object))
+            a = depth_mm[pool].astype(np.int32)
+            t = true_depth_mm[pool].astype(np.int32)
+            # a hole (0) or no true surface (0) says nothing about the object: not kept by depth
+            by_depth = ~kept & (a > 0) & (t > 0) & (np.abs(a - t) <= tol[pool])
         self.object_px += _codes_bincount(codes)
-        self.object_kept_px += _codes_bincount(codes[kept])
+        self.object_kept_px += _codes_bincount(codes[kept | by_depth])
+        self.object_kept_depth_px += _codes_bincount(codes[by_depth])
         self._append_case_psnr(self.object_case_psnr, codes, _sq_dist(rgb[pool], true_rgb[pool]))
 
     def merge(self, other: FidelityAccumulator) -> None:
         """Add ``other``'s frames (e.g. an episode's into the dataset's total) without recomputing them."""
-        for name in ("psnr_whole", "psnr_region", "psnr_robot", "psnr_inpaint", "ssim_whole", "ssim_region"):
+        for name in ("psnr_whole", "psnr_region", "psnr_human", "psnr_robot", "ssim_whole", "ssim_region"):
             getattr(self, name).extend(getattr(other, name))
         for name in ("inter", "union", "frames", "human_frames", "object_frames"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
         for name in ("human_px", "human_indistinct_px", "human_left_px", "human_other_px", "object_px",
-                     "object_kept_px"):
+                     "object_kept_px", "object_kept_depth_px"):
             getattr(self, name)[:] += getattr(other, name)
         self.depth.counts += other.depth.counts
         self.depth_region.counts += other.depth_region.counts
-        for name in ("human_case_psnr_region", "human_case_psnr_inpaint", "object_case_psnr"):
+        for name in ("human_case_psnr_region", "human_case_psnr_human", "object_case_psnr"):
             mine = getattr(self, name)
             for code, values in getattr(other, name).items():
                 mine.setdefault(code, []).extend(values)
@@ -344,7 +415,8 @@ class FidelityAccumulator:
             into.setdefault(int(c), []).append(_psnr_from_sse(float(sse[c]), 3 * int(n[c])))
 
     def summary(self) -> dict[str, Any]:
-        """The report's keys (``psnr_db``, ``psnr_region_db``, ``ssim``, ``robot_iou``, ``depth_median_mm``,
+        """The report's keys (``psnr_db``, ``psnr_region_db`` (human & ~robot), ``psnr_human_db`` (whole
+        human region, the former ``psnr_region_db``), ``ssim``, ``robot_iou``, ``depth_median_mm``,
         ``human_left_frac``, ``object_kept_frac``, ..., and ``cases``). Metrics the ground truth cannot
         give are NaN (fractions) or None (pixel counts, case tables)."""
 
@@ -355,7 +427,7 @@ class FidelityAccumulator:
             "frames": self.frames,
             "psnr_db": mean(self.psnr_whole),
             "psnr_region_db": mean(self.psnr_region),
-            "psnr_inpaint_db": mean(self.psnr_inpaint),
+            "psnr_human_db": mean(self.psnr_human),
             "ssim": mean(self.ssim_whole),
             "ssim_region": mean(self.ssim_region),
             "psnr_robot_db": mean(self.psnr_robot),
@@ -378,13 +450,14 @@ class FidelityAccumulator:
             else float("nan"),
             "object_px": int(self.object_px.sum()) if obj else None,
             "object_kept_px": int(self.object_kept_px.sum()) if obj else None,
+            "object_kept_depth_px": int(self.object_kept_depth_px.sum()) if obj else None,
         }
         cases: dict[str, Any] = {"human": None, "object": None}
         if human:
             cases["human"] = {
                 name: {"code": c, "human_left_frac": _frac(int(self.human_left_px[c]), int(distinct[c])),
                        "psnr_region_db": mean(self.human_case_psnr_region.get(c, [])),
-                       "psnr_inpaint_db": mean(self.human_case_psnr_inpaint.get(c, [])),
+                       "psnr_human_db": mean(self.human_case_psnr_human.get(c, [])),
                        "px": int(self.human_px[c]), "indistinct_px": int(self.human_indistinct_px[c]),
                        "left_px": int(self.human_left_px[c]), "other_px": int(self.human_other_px[c])}
                 for name, c in _case_names(self.human_legend, self.human_px)}
@@ -392,7 +465,8 @@ class FidelityAccumulator:
             cases["object"] = {
                 name: {"code": c, "object_kept_frac": _frac(int(self.object_kept_px[c]), int(self.object_px[c])),
                        "psnr_object_db": mean(self.object_case_psnr.get(c, [])),
-                       "px": int(self.object_px[c]), "kept_px": int(self.object_kept_px[c])}
+                       "px": int(self.object_px[c]), "kept_px": int(self.object_kept_px[c]),
+                       "kept_depth_px": int(self.object_kept_depth_px[c])}
                 for name, c in _case_names(self.object_legend, self.object_px)}
         out["cases"] = cases
         return out

@@ -17,7 +17,9 @@ from fidelity.metrics import (
     TARGETS,
     FidelityAccumulator,
     codec_space,
+    depth_noise_k,
     meets,
+    object_depth_tol_mm,
 )
 
 HUMAN_LEGEND = {"exo_arm": 1, "border_hand": 2, "torso_head": 3, "loose_sleeve": 4}
@@ -35,8 +37,10 @@ def _frame() -> dict[str, np.ndarray]:
                                (1,2) exactly halfway (not left: the test is strict), (1,3) nothing,
                                (1,4) a bright magenta nearer the recorded grey than the truth, but neither
                                (wrong content: "other", not left)
-    row 2, objects: (2,0) toy kept (5 levels off), (2,1) toy erased (50 off), (2,2) held kept,
-                    (2,3) held under the true robot (excluded, though erased)
+    row 2, objects: (2,0) toy kept (5 levels off), (2,1) toy erased (50 off, and the depth of the table
+                    40 mm behind), (2,2) held kept, (2,3) held under the true robot (excluded, though erased)
+    depth: 1000 mm everywhere in truth and adapted frame but (2,1); too few pixels for a noise estimate, so
+    the object depth tolerance is its 2 mm floor
     """
     h, w = 3, 5
     truth = np.full((h, w, 3), TRUTH, np.uint8)
@@ -66,8 +70,11 @@ def _frame() -> dict[str, np.ndarray]:
     adapted[2, 0, 0] = TRUTH + 5
     adapted[2, 1] = TRUTH + 50
     adapted[2, 3] = TRUTH + 80
+    true_depth = np.full((h, w), 1000, np.uint16)
+    depth = true_depth.copy()
+    depth[2, 1] = 1040
     return {"rgb": adapted, "truth": truth, "recorded": recorded, "human_case": human_case,
-            "object_case": object_case, "robot": robot}
+            "object_case": object_case, "robot": robot, "depth": depth, "true_depth": true_depth}
 
 
 def _exact(**legends: dict[str, int]) -> FidelityAccumulator:
@@ -76,9 +83,8 @@ def _exact(**legends: dict[str, int]) -> FidelityAccumulator:
 
 
 def _add(acc: FidelityAccumulator, f: dict[str, np.ndarray], new_keys: bool = True) -> None:
-    depth = np.full(f["robot"].shape, 1000, np.uint16)
     extra = {"recorded_rgb": f["recorded"], "human_case": f["human_case"], "object_case": f["object_case"]}
-    acc.add(f["rgb"], f["truth"], f["human_case"] > 0, f["robot"], f["robot"], depth, depth,
+    acc.add(f["rgb"], f["truth"], f["human_case"] > 0, f["robot"], f["robot"], f["depth"], f["true_depth"],
             **(extra if new_keys else {}))
 
 
@@ -111,14 +117,121 @@ def test_object_kept_tolerates_chroma_subsampling_not_erasure() -> None:
     far = np.linalg.norm(codec_space(coded) - codec_space(truth), axis=-1)
     assert far.max() < OBJECT_KEPT_DIST
     no_robot = np.zeros((16, 16), bool)
-    depth = np.full((16, 16), 1000, np.uint16)
+    true_depth = np.full((16, 16), 1000, np.uint16)
+    true_depth[object_case > 0] = 960  # the toy stands 40 mm in front of the table
     kept = FidelityAccumulator()
-    kept.add(coded, truth, no_robot, None, no_robot, depth, depth, object_case=object_case)
-    assert kept.summary()["object_kept_frac"] == 1.0
+    kept.add(coded, truth, no_robot, None, no_robot, true_depth, true_depth, object_case=object_case)
+    assert kept.summary()["object_kept_frac"] == 1.0 and kept.summary()["object_kept_depth_px"] == 0
     erased = truth.copy()
-    erased[object_case > 0] = (150, 110, 70)  # inpainted with the table
+    erased[object_case > 0] = (150, 110, 70)  # inpainted with the table: its colour and its depth
     gone = FidelityAccumulator()
-    gone.add(erased, truth, no_robot, None, no_robot, depth, depth, object_case=object_case)
+    gone.add(erased, truth, no_robot, None, no_robot, np.full((16, 16), 1000, np.uint16), true_depth,
+             object_case=object_case)
+    assert gone.summary()["object_kept_frac"] == 0.0
+
+
+def _object_depth_frame() -> dict[str, np.ndarray]:
+    """A 20x20 frame, wood 1 m away with noise of exactly +-4 mm (k = 4 / 0.6745 mm/m^2: the 3-sigma tolerance
+    is 3 * 4 / 0.6745 = 17.79 mm at 1 m, x4 at 2 m), a few flying pixels (+500 mm: outside the noise window,
+    not noise) and object pixels in row 0 (surface 1 m away, the table 40 mm behind it), each (colour,
+    adapted depth - true depth):
+
+    (0,0) blurred rim (colour halfway to the table), +10 mm: kept by depth
+    (0,1) blurred rim, +17 mm: kept by depth (17 <= 17.79)
+    (0,2) blurred rim, +18 mm: not kept (18 > 17.79)
+    (0,3) erased: the table's colour and depth (40 mm behind the object): not kept
+    (0,4) blurred rim, depth hole (0): not kept (a hole says nothing)
+    (0,5) colour right, depth hole: kept by colour
+    (0,6) blurred rim 2 m away, +50 mm: kept by depth (tolerance 4 * 17.79 = 71.2 mm there)
+    (0,7) under the true robot: excluded
+    and a human pixel (1,0) whose wrong depth (+300) must not enter the noise estimate.
+    """
+    h = w = 20
+    table, toy = (150, 110, 70), (40, 60, 200)
+    truth = np.zeros((h, w, 3), np.uint8)
+    truth[:] = table
+    true_depth = np.full((h, w), 1000, np.int32)
+    noise = np.where(np.indices((h, w)).sum(axis=0) % 2 == 0, 4, -4)
+    depth = true_depth + noise
+    depth[5, 0:6] += 500  # flying pixels
+    object_case = np.zeros((h, w), np.uint8)
+    object_case[0, :8] = 1
+    truth[0, :8] = toy
+    true_depth[0, 6] = 2000
+    adapted = truth.copy()
+    rim = tuple((np.array(toy) + np.array(table)) // 2)
+    adapted[0, [0, 1, 2, 4, 6]] = rim
+    adapted[0, 3] = table
+    depth[0, :8] = true_depth[0, :8] + np.array([10, 17, 18, 40, 0, 0, 50, 0])
+    depth[0, [4, 5]] = 0
+    robot = np.zeros((h, w), bool)
+    robot[0, 7] = True
+    region = np.zeros((h, w), bool)
+    region[1, 0] = True
+    depth[1, 0] += 300
+    return {"rgb": adapted, "truth": truth, "depth": depth.astype(np.uint16),
+            "true_depth": true_depth.astype(np.uint16), "object_case": object_case, "robot": robot,
+            "region": region}
+
+
+def test_depth_noise_k_by_hand() -> None:
+    z = np.array([1.0, 1.0, 2.0, 2.0, 1.0])
+    resid = np.array([4.0, -4.0, 16.0, -16.0, 500.0])  # |r| / z^2 = 4 each; 500 is outside the window
+    assert math.isclose(depth_noise_k(resid, z, min_px=4), 4 / 0.6745)
+    assert depth_noise_k(resid, z, min_px=5) == 0.0  # too few residuals: no estimate, the exact test
+
+
+def test_object_kept_by_depth_by_hand() -> None:
+    f = _object_depth_frame()
+    scene = ~(f["region"] | f["robot"] | (f["object_case"] > 0))
+    tol = object_depth_tol_mm(f["depth"], f["true_depth"], scene)
+    assert math.isclose(tol[0, 0], 3 * 4 / 0.6745, rel_tol=1e-5)
+    assert math.isclose(tol[0, 6], 3 * 4 / 0.6745 * 4, rel_tol=1e-5)
+    acc = _exact(object_legend=OBJECT_LEGEND)
+    acc.add(f["rgb"], f["truth"], f["region"], f["robot"], f["robot"], f["depth"], f["true_depth"],
+            object_case=f["object_case"])
+    s = acc.summary()
+    assert s["object_px"] == 7
+    # (0,5) by colour; (0,0), (0,1), (0,6) by depth; (0,2) 18 mm off, (0,3) erased, (0,4) a hole
+    assert s["object_kept_px"] == 4 and s["object_kept_depth_px"] == 3
+    toy = s["cases"]["object"]["toy"]
+    assert toy["kept_px"] == 4 and toy["kept_depth_px"] == 3 and toy["object_kept_frac"] == 4 / 7
+    # without the adapted depth, colour alone: only (0,5)
+    colour_only = _exact()
+    colour_only.add(f["rgb"], f["truth"], f["region"], f["robot"], f["robot"], None, f["true_depth"],
+                    object_case=f["object_case"])
+    assert colour_only.summary()["object_kept_px"] == 1 and colour_only.summary()["object_kept_depth_px"] == 0
+
+
+def test_object_blurred_rim_kept_erased_object_not() -> None:
+    """A sharp-truth toy seen through a blurring camera keeps every pixel; erased, it keeps none."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    h, w = 40, 40
+    truth = np.zeros((h, w, 3), np.uint8)
+    truth[:] = (150, 110, 70)
+    object_case = np.zeros((h, w), np.uint8)
+    object_case[12:28, 10:30] = 1
+    truth[object_case > 0] = (40, 60, 200)
+    true_depth = np.full((h, w), 1200, np.int32)
+    true_depth[object_case > 0] = 1150  # 50 mm in front of the table
+    sigma_mm = 3.0 * 1.2**2  # 0.003 z^2 m, as the sample's sensor
+    noisy = true_depth + np.round(sigma_mm * rng.standard_normal((h, w))).astype(np.int32)
+    blurred = cv2.GaussianBlur(truth, (0, 0), 0.8)
+    no = np.zeros((h, w), bool)
+    colour = FidelityAccumulator()
+    colour.add(blurred, truth, no, None, no, None, true_depth.astype(np.uint16), object_case=object_case)
+    assert colour.summary()["object_kept_frac"] < 1.0  # the colour test alone fails the untouched rim
+    acc = FidelityAccumulator()
+    acc.add(blurred, truth, no, None, no, noisy.astype(np.uint16), true_depth.astype(np.uint16),
+            object_case=object_case)
+    assert acc.summary()["object_kept_frac"] == 1.0 and acc.summary()["object_kept_depth_px"] > 0
+    erased_rgb = np.full_like(truth, (150, 110, 70))
+    erased_depth = np.where(object_case > 0, 1200, noisy) + (noisy - true_depth)
+    gone = FidelityAccumulator()
+    gone.add(erased_rgb, truth, no, None, no, erased_depth.astype(np.uint16), true_depth.astype(np.uint16),
+             object_case=object_case)
     assert gone.summary()["object_kept_frac"] == 0.0
 
 
@@ -134,14 +247,16 @@ def test_human_left_and_object_kept_by_hand() -> None:
     assert s["object_px"] == 3 and s["object_kept_px"] == 2 and s["object_kept_frac"] == 2 / 3
     human, obj = s["cases"]["human"], s["cases"]["object"]
     assert set(human) == set(HUMAN_LEGEND) and set(obj) == set(OBJECT_LEGEND)  # every case named, even empty
-    assert human["exo_arm"] | {"psnr_region_db": 0, "psnr_inpaint_db": 0} == {
+    assert human["exo_arm"] | {"psnr_region_db": 0, "psnr_human_db": 0} == {
         "code": 1, "human_left_frac": 1 / 2, "px": 3, "indistinct_px": 1, "left_px": 1, "other_px": 0,
-        "psnr_region_db": 0, "psnr_inpaint_db": 0}
+        "psnr_region_db": 0, "psnr_human_db": 0}
+    assert "psnr_inpaint_db" not in s and "psnr_inpaint_db" not in human["exo_arm"]  # renamed, no alias
     assert human["border_hand"]["human_left_frac"] == 1 / 4 and human["border_hand"]["px"] == 4
     assert human["border_hand"]["other_px"] == 1
     assert human["torso_head"]["px"] == 0 and math.isnan(human["torso_head"]["human_left_frac"])
     assert obj["toy"]["object_kept_frac"] == 1 / 2 and obj["held"]["object_kept_frac"] == 1.0
     assert obj["held"]["px"] == 1 and math.isnan(obj["pushed"]["object_kept_frac"])
+    assert s["object_kept_depth_px"] == 0 and obj["toy"]["kept_depth_px"] == 0  # the erased toy: 40 mm off
 
 
 def test_case_psnr_by_hand() -> None:
@@ -153,16 +268,19 @@ def test_case_psnr_by_hand() -> None:
     def db(sse: float, n_pixels: int) -> float:
         return 10 * math.log10(255**2 * 3 * n_pixels / sse)
 
-    # exo_arm without the robot pixel: errors (0,0) 100 per channel, (0,1) 2, (0,2) 5
+    # psnr_region_db (the issue's region, human & ~robot): exo_arm without the robot pixel: errors
+    # (0,0) 100 per channel, (0,1) 2, (0,2) 5
     sse_inpaint = 3 * (100**2 + 2**2 + 5**2)
-    assert math.isclose(human["exo_arm"]["psnr_inpaint_db"], db(sse_inpaint, 3))
-    # with it ((0,3): 100 per channel), as psnr_region_db counts the overlap with the true robot
-    assert math.isclose(human["exo_arm"]["psnr_region_db"], db(sse_inpaint + 3 * 100**2, 4))
+    assert math.isclose(human["exo_arm"]["psnr_region_db"], db(sse_inpaint, 3))
+    # psnr_human_db: with it ((0,3): 100 per channel), the whole human region
+    assert math.isclose(human["exo_arm"]["psnr_human_db"], db(sse_inpaint + 3 * 100**2, 4))
     assert math.isclose(s["cases"]["object"]["toy"]["psnr_object_db"], db(5**2 + 3 * 50**2, 2))
     # the whole-pool PSNR: exo_arm's three pixels + border_hand's (90, 0, 50 per channel; magenta 155, 50, 155)
     sse_border = 3 * (90**2 + 50**2) + 155**2 + 50**2 + 155**2
-    assert math.isclose(human["border_hand"]["psnr_inpaint_db"], db(sse_border, 4))
-    assert math.isclose(s["psnr_inpaint_db"], db(sse_inpaint + sse_border, 7), rel_tol=1e-6)  # float32
+    assert math.isclose(human["border_hand"]["psnr_region_db"], db(sse_border, 4))
+    assert math.isclose(human["border_hand"]["psnr_human_db"], db(sse_border, 4))  # no robot in it
+    assert math.isclose(s["psnr_region_db"], db(sse_inpaint + sse_border, 7), rel_tol=1e-6)  # float32
+    assert math.isclose(s["psnr_human_db"], db(sse_inpaint + 3 * 100**2 + sse_border, 8), rel_tol=1e-6)
 
 
 def test_accumulates_over_frames_and_merges() -> None:
@@ -192,7 +310,8 @@ def test_old_ground_truth_gives_null_metrics() -> None:
     assert res["human_px"] is None and res["object_px"] is None
     assert res["cases"] == {"human": None, "object": None}
     assert res["met"]["human_left_frac"] is None and res["met"]["object_kept_frac"] is None
-    assert res["psnr_db"] is not None and res["psnr_inpaint_db"] is not None  # the rest still evaluates
+    assert res["psnr_db"] is not None and res["psnr_region_db"] is not None  # the rest still evaluates
+    assert res["object_kept_depth_px"] is None
     assert "n/a" in format_table(res)
 
 
@@ -203,7 +322,7 @@ def test_evaluate_visual_reads_the_new_keys() -> None:
     gt = {"robot_rgb": f["truth"][None], "human_mask": (f["human_case"] > 0)[None], "robot_mask": f["robot"][None],
           "robot_depth_mm": np.full((1, 3, 5), 1000, np.uint16), "recorded_rgb": f["recorded"][None],
           "human_case": f["human_case"][None], "object_case": f["object_case"][None]}
-    vis = VisualEpisode(rgb=f["rgb"][None], depth_mm=gt["robot_depth_mm"], robot_mask=f["robot"][None])
+    vis = VisualEpisode(rgb=f["rgb"][None], depth_mm=f["depth"][None], robot_mask=f["robot"][None])
     s = evaluate_visual(vis, gt, acc=_exact()).summary()
     assert s["human_left_frac"] == 2 / 6 and s["object_kept_frac"] == 2 / 3
     assert set(s["cases"]["human"]) == {"case_1", "case_2"}  # no legend: named by code
@@ -219,6 +338,7 @@ def test_targets_and_table() -> None:
     assert res["met"]["human_left_frac"] is False and res["cases"]["object"]["held"]["met"] is True
     table = format_table(res)
     assert "human pixels left" in table and "object kept: toy" in table and "human left: border_hand" in table
+    assert "PSNR, human/exo minus robot" in table and "psnr_human_db is the former psnr_region_db" in table
 
 
 def test_case_legends_from_info_json(tmp_path: Path) -> None:
