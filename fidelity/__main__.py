@@ -34,6 +34,7 @@ ROWS = (
     ("human_left_frac", "human pixels left", "", "{:.5f}"),
     ("human_indistinct_px", "human pixels indistinct", "px", "{:d}"),
     ("human_other_px", "human pixels now something else", "px", "{:d}"),
+    ("human_hidden_px", "human px hiding an object (apart)", "px", "{:d}"),
     ("object_kept_frac", "object pixels kept", "", "{:.4f}"),
     ("object_kept_depth_px", "  of them kept by depth only", "px", "{:d}"),
 )

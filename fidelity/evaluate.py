@@ -77,7 +77,8 @@ def case_legends(dataset_dir: Path) -> tuple[dict[str, int], dict[str, int]]:
 
 def frame_truth(gt: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray | None]:
     """The optional per-frame ground truth :meth:`FidelityAccumulator.add` takes (None for missing keys)."""
-    return {key: (gt[key][k] if key in gt else None) for key in ("recorded_rgb", "human_case", "object_case")}
+    keys = ("recorded_rgb", "human_case", "object_case", "hidden_object_mask")
+    return {key: (gt[key][k] if key in gt else None) for key in keys}
 
 
 def align_monotone(query: np.ndarray, reference: np.ndarray) -> np.ndarray:

@@ -28,7 +28,11 @@
     differ by no more than :data:`HUMAN_DISTINCT_DIST` the image cannot tell human from robot domain
     (``human_indistinct_px``: neither left nor removed, not in the fraction's denominator). A colour
     off that line (``human_other_px``: inpainted with something that is neither, e.g. another object's
-    colour) is wrong content, which the PSNRs measure, not the human left behind;
+    colour) is wrong content, which the PSNRs measure, not the human left behind. Pixels where the
+    robot frame shows an object the recording hides behind the operator (``hidden_object_mask``) are
+    counted apart too (``human_hidden_px``): the truth there is not the scene behind the person but an
+    object no frame showed, and a correct fill (the table behind) can look like the person when skin
+    and table are alike;
   - ``object_kept_frac``: over the true object pixels that are not true robot pixels, the fraction
     *kept*: colour within :data:`OBJECT_KEPT_DIST` of the truth, OR (with the adapted depth) depth within
     the frame's noise tolerance of the true depth (:func:`object_depth_tol_mm`). The colour test alone
@@ -269,6 +273,8 @@ class FidelityAccumulator:
     human_indistinct_px: np.ndarray = field(default_factory=_zeros)
     human_left_px: np.ndarray = field(default_factory=_zeros)
     human_other_px: np.ndarray = field(default_factory=_zeros)
+    human_hidden_px: np.ndarray = field(default_factory=_zeros)
+    """Per case code: pixels where the truth shows an object the recording hid behind the human (not judged)."""
     """Per case code: distinct pixels whose adapted colour is neither the human's nor the truth's."""
     human_case_psnr_region: dict[int, list[float]] = field(default_factory=dict)
     """Per case code: per-frame PSNR over the case's pixels that are not true robot pixels."""
@@ -297,6 +303,7 @@ class FidelityAccumulator:
         recorded_rgb: np.ndarray | None = None,
         human_case: np.ndarray | None = None,
         object_case: np.ndarray | None = None,
+        hidden_object_mask: np.ndarray | None = None,
     ) -> None:
         """One frame: adapted vs true colour, the true human/exo ``region``, robot masks and depths.
 
@@ -331,13 +338,14 @@ class FidelityAccumulator:
             ycc, true_ycc = codec_space(rgb, sigma), codec_space(true_rgb, sigma)  # once per frame, for both
             if human:
                 self._add_human(rgb, true_rgb, ycc, true_ycc, codec_space(recorded_rgb, sigma), human_case,
-                                true_robot_mask)
+                                true_robot_mask, hidden_object_mask)
             if object_case is not None:
                 self._add_object(rgb, true_rgb, ycc, true_ycc, object_case, true_robot_mask, region, depth_mm,
                                  true_depth_mm)
 
     def _add_human(self, rgb: np.ndarray, true_rgb: np.ndarray, ycc: np.ndarray, true_ycc: np.ndarray,
-                   recorded_ycc: np.ndarray, human_case: np.ndarray, true_robot_mask: np.ndarray) -> None:
+                   recorded_ycc: np.ndarray, human_case: np.ndarray, true_robot_mask: np.ndarray,
+                   hidden_object: np.ndarray | None = None) -> None:
         """Human metrics of one frame (``*_ycc``: :func:`codec_space` of the adapted, true and recorded frames)."""
         self.human_frames += 1
         in_human = human_case > 0
@@ -354,16 +362,19 @@ class FidelityAccumulator:
         towards = recorded - truth
         sep_sq = np.einsum("...c,...c->...", towards, towards)
         distinct = sep_sq > HUMAN_DISTINCT_DIST**2
+        hidden = np.zeros_like(distinct) if hidden_object is None else hidden_object[pool]
+        judged = distinct & ~hidden
         # position along truth -> recorded (0 at the truth, 1 at the recorded colour) and distance off that line
         along = np.einsum("...c,...c->...", adapted - truth, towards) / np.maximum(sep_sq, 1e-6)
         off_sq = _sq_dist_f(adapted, truth + along[:, None] * towards)
         on_line = off_sq <= OBJECT_KEPT_DIST**2
         # strictly past the midpoint (= strictly nearer the recorded colour): a pixel halfway counts as removed
-        left = distinct & on_line & (along > 0.5)
+        left = judged & on_line & (along > 0.5)
         self.human_px += _codes_bincount(codes)
         self.human_indistinct_px += _codes_bincount(codes[~distinct])
+        self.human_hidden_px += _codes_bincount(codes[hidden & distinct])
         self.human_left_px += _codes_bincount(codes[left])
-        self.human_other_px += _codes_bincount(codes[distinct & ~on_line])
+        self.human_other_px += _codes_bincount(codes[judged & ~on_line])
         self._append_case_psnr(self.human_case_psnr_region, codes, err_true)
 
     def _add_object(self, rgb: np.ndarray, true_rgb: np.ndarray, ycc: np.ndarray, true_ycc: np.ndarray,
@@ -394,7 +405,8 @@ class FidelityAccumulator:
             getattr(self, name).extend(getattr(other, name))
         for name in ("inter", "union", "frames", "human_frames", "object_frames"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
-        for name in ("human_px", "human_indistinct_px", "human_left_px", "human_other_px", "object_px",
+        for name in ("human_px", "human_indistinct_px", "human_left_px", "human_other_px", "human_hidden_px",
+                     "object_px",
                      "object_kept_px", "object_kept_depth_px"):
             getattr(self, name)[:] += getattr(other, name)
         self.depth.counts += other.depth.counts
@@ -439,13 +451,14 @@ class FidelityAccumulator:
             "depth_valid_px": self.depth.n,
         }
         human, obj = self.human_frames > 0, self.object_frames > 0
-        distinct = self.human_px - self.human_indistinct_px
+        distinct = self.human_px - self.human_indistinct_px - self.human_hidden_px
         out |= {
             "human_left_frac": _frac(int(self.human_left_px.sum()), int(distinct.sum())) if human else float("nan"),
             "human_px": int(self.human_px.sum()) if human else None,
             "human_indistinct_px": int(self.human_indistinct_px.sum()) if human else None,
             "human_left_px": int(self.human_left_px.sum()) if human else None,
             "human_other_px": int(self.human_other_px.sum()) if human else None,
+            "human_hidden_px": int(self.human_hidden_px.sum()) if human else None,
             "object_kept_frac": _frac(int(self.object_kept_px.sum()), int(self.object_px.sum())) if obj
             else float("nan"),
             "object_px": int(self.object_px.sum()) if obj else None,
@@ -459,7 +472,8 @@ class FidelityAccumulator:
                        "psnr_region_db": mean(self.human_case_psnr_region.get(c, [])),
                        "psnr_human_db": mean(self.human_case_psnr_human.get(c, [])),
                        "px": int(self.human_px[c]), "indistinct_px": int(self.human_indistinct_px[c]),
-                       "left_px": int(self.human_left_px[c]), "other_px": int(self.human_other_px[c])}
+                       "left_px": int(self.human_left_px[c]), "other_px": int(self.human_other_px[c]),
+                       "hidden_px": int(self.human_hidden_px[c])}
                 for name, c in _case_names(self.human_legend, self.human_px)}
         if obj:
             cases["object"] = {

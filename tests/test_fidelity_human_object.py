@@ -249,7 +249,7 @@ def test_human_left_and_object_kept_by_hand() -> None:
     assert set(human) == set(HUMAN_LEGEND) and set(obj) == set(OBJECT_LEGEND)  # every case named, even empty
     assert human["exo_arm"] | {"psnr_region_db": 0, "psnr_human_db": 0} == {
         "code": 1, "human_left_frac": 1 / 2, "px": 3, "indistinct_px": 1, "left_px": 1, "other_px": 0,
-        "psnr_region_db": 0, "psnr_human_db": 0}
+        "hidden_px": 0, "psnr_region_db": 0, "psnr_human_db": 0}
     assert "psnr_inpaint_db" not in s and "psnr_inpaint_db" not in human["exo_arm"]  # renamed, no alias
     assert human["border_hand"]["human_left_frac"] == 1 / 4 and human["border_hand"]["px"] == 4
     assert human["border_hand"]["other_px"] == 1
@@ -302,7 +302,8 @@ def test_old_ground_truth_gives_null_metrics() -> None:
     f = _frame()
     old_gt = {"robot_rgb": f["truth"][None], "human_mask": (f["human_case"] > 0)[None],
               "robot_mask": f["robot"][None], "robot_depth_mm": np.full((1, 3, 5), 1000, np.uint16)}
-    assert frame_truth(old_gt, 0) == {"recorded_rgb": None, "human_case": None, "object_case": None}
+    assert frame_truth(old_gt, 0) == {"recorded_rgb": None, "human_case": None, "object_case": None,
+                                      "hidden_object_mask": None}
     acc = _exact()
     _add(acc, f, new_keys=False)
     res = _json_safe(with_targets_met(acc.summary()))
@@ -435,3 +436,21 @@ def test_fidelity_cli_new_keys_on_written_dataset(tmp_path: Path) -> None:
     assert 0.45 < res["human_left_frac"] < 0.55
     assert res["object_kept_frac"] > 0.95 and res["cases"]["object"]["pushed"]["px"] == n * 10 * 36
     assert res["cases"]["human"]["exo_arm"]["met"] is False
+
+
+def test_human_pixels_hiding_an_object_are_counted_apart() -> None:
+    """Where the truth shows an object the recording hid behind the human, a pixel showing the human's colour is
+    not judged (the fill is the scene behind, which may look like the human): counted as hidden, out of the
+    fraction. Marking the left pixel (0,0) hidden turns exo_arm's 1/2 into 0/1."""
+    f = _frame()
+    hidden = np.zeros(f["human_case"].shape, bool)
+    hidden[0, 0] = True
+    acc = _exact(human_legend=HUMAN_LEGEND, object_legend=OBJECT_LEGEND)
+    acc.add(f["rgb"], f["truth"], f["human_case"] > 0, f["robot"], f["robot"], f["depth"], f["true_depth"],
+            recorded_rgb=f["recorded"], human_case=f["human_case"], object_case=f["object_case"],
+            hidden_object_mask=hidden)
+    s = acc.summary()
+    assert s["human_hidden_px"] == 1 and s["human_left_px"] == 1
+    assert s["human_left_frac"] == 1 / 5
+    assert s["cases"]["human"]["exo_arm"]["hidden_px"] == 1
+    assert s["cases"]["human"]["exo_arm"]["human_left_frac"] == 0.0
