@@ -112,11 +112,11 @@ class DepthStability:
             self._first = False
             self._count[:] = 1
         else:
+            # |d - prev| <= tol(d), in saturating uint16: a reading that appears or vanishes differs by
+            # the reading itself, more than the tolerance; two missing readings differ by 0 (still)
             tol = cv2.addWeighted(d, self.tol_frac, d, 0.0, self.tol_mm, dtype=cv2.CV_16U)
-            moved = cv2.compare(cv2.absdiff(d, self._prev), tol, cv2.CMP_GT)
-            moved |= cv2.compare(d, 0, cv2.CMP_EQ) ^ cv2.compare(self._prev, 0, cv2.CMP_EQ)  # appeared/vanished
-            cv2.add(self._count, 1, dst=self._count)  # saturating
-            np.copyto(self._count, 0, where=moved > 0)
+            still = cv2.compare(cv2.absdiff(d, self._prev), tol, cv2.CMP_LE)  # 255 still, 0 moved
+            cv2.min(cv2.add(self._count, 1), still, dst=self._count)  # count + 1 where still, else 0
         np.copyto(self._prev, d)
         return self._count
 
