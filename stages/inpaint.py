@@ -39,7 +39,7 @@ from typing import Literal, Protocol
 import cv2
 import numpy as np
 
-from stages.masks import bbox, dilate
+from stages.masks import DepthStability, bbox, dilate
 
 
 class FillSource(IntEnum):
@@ -91,34 +91,6 @@ class Inpainter(Protocol):
     (callers may hold a result while later frames are inpainted, e.g. while a refine batch fills)."""
 
     def __call__(self, rgb: np.ndarray, depth_mm: np.ndarray, mask: np.ndarray) -> InpaintResult: ...
-
-
-class DepthStability:
-    """How many frames each pixel's depth has stayed put: within ``tol_mm + tol_frac * z`` of the
-    previous frame's (two invalid readings in a row count as still: nothing known moved there).
-    One (H, W) image of state; call :meth:`update` on the frames in order."""
-
-    def __init__(self, height: int, width: int, tol_mm: float, tol_frac: float) -> None:
-        self.tol_mm, self.tol_frac = float(tol_mm), float(tol_frac)
-        self._prev = np.zeros((height, width), dtype=np.uint16)
-        self._count = np.zeros((height, width), dtype=np.uint8)
-        self._first = True
-
-    def update(self, depth_mm: np.ndarray) -> np.ndarray:
-        """Frames (H, W) uint8 (saturating at 255) this pixel has been still, this frame included
-        (0 = it moved now; the first frame counts as still for every pixel)."""
-        d = np.ascontiguousarray(depth_mm, dtype=np.uint16)
-        if self._first:
-            self._first = False
-            self._count[:] = 1
-        else:
-            # |d - prev| <= tol(d), in saturating uint16: a reading that appears or vanishes differs by
-            # the reading itself, more than the tolerance; two missing readings differ by 0 (still)
-            tol = cv2.addWeighted(d, self.tol_frac, d, 0.0, self.tol_mm, dtype=cv2.CV_16U)
-            still = cv2.compare(cv2.absdiff(d, self._prev), tol, cv2.CMP_LE)  # 255 still, 0 moved
-            cv2.min(cv2.add(self._count, 1), still, dst=self._count)  # count + 1 where still, else 0
-        np.copyto(self._prev, d)
-        return self._count
 
 
 def learnable(mask: np.ndarray, margin_px: int, still: np.ndarray | None, still_frames: int) -> np.ndarray:

@@ -348,6 +348,8 @@ def median_nonzero(stack_mm: np.ndarray) -> np.ndarray:
 
 
 _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+STILL_SURE_FRAMES = 12
+"""A remembered object whose depth has stayed put this many frames (1 s at 12 Hz) is at rest: not unsure."""
 
 
 def _closer_in_colour(rgb: np.ndarray, pixels: np.ndarray, region_a: np.ndarray, region_b: np.ndarray,
@@ -426,6 +428,34 @@ def scene_contact(core: np.ndarray, scene_px: np.ndarray) -> np.ndarray:
     """``core`` pixels with a 4-neighbour in ``scene_px``. ``core`` holds no depth-edge pixels, so such
     a neighbour is on the same surface: the foreground there runs continuously into the scene."""
     return core & cv2.dilate(_as_u8(scene_px), _CROSS).view(bool)
+
+
+class DepthStability:
+    """How many frames each pixel's depth has stayed put: within ``tol_mm + tol_frac * z`` of the
+    previous frame's (two invalid readings in a row count as still: nothing known moved there).
+    One (H, W) image of state; call :meth:`update` on the frames in order."""
+
+    def __init__(self, height: int, width: int, tol_mm: float, tol_frac: float) -> None:
+        self.tol_mm, self.tol_frac = float(tol_mm), float(tol_frac)
+        self._prev = np.zeros((height, width), dtype=np.uint16)
+        self._count = np.zeros((height, width), dtype=np.uint8)
+        self._first = True
+
+    def update(self, depth_mm: np.ndarray) -> np.ndarray:
+        """Frames (H, W) uint8 (saturating at 255) this pixel has been still, this frame included
+        (0 = it moved now; the first frame counts as still for every pixel)."""
+        d = np.ascontiguousarray(depth_mm, dtype=np.uint16)
+        if self._first:
+            self._first = False
+            self._count[:] = 1
+        else:
+            # |d - prev| <= tol(d), in saturating uint16: a reading that appears or vanishes differs by
+            # the reading itself, more than the tolerance; two missing readings differ by 0 (still)
+            tol = cv2.addWeighted(d, self.tol_frac, d, 0.0, self.tol_mm, dtype=cv2.CV_16U)
+            still = cv2.compare(cv2.absdiff(d, self._prev), tol, cv2.CMP_LE)  # 255 still, 0 moved
+            cv2.min(cv2.add(self._count, 1), still, dst=self._count)  # count + 1 where still, else 0
+        np.copyto(self._prev, d)
+        return self._count
 
 
 @dataclass(frozen=True)
@@ -555,6 +585,8 @@ class HumanMasker:
         # the previous frame's objects and depth (scene rule: an object stays one while it lies still)
         self._objects_prev: np.ndarray | None = None
         self._objects_depth_prev: np.ndarray | None = None
+        # how long each pixel's depth has stayed put: a remembered object at rest is sure, a moving one is not
+        self._still = DepthStability(*self.background_mm.shape, cfg.edge_tol_mm, cfg.edge_tol_frac)
 
     def __call__(
         self,
@@ -592,6 +624,7 @@ class HumanMasker:
         uncertain = np.zeros(cand.shape, dtype=bool)
         if cfg.scene_rule:
             weak = _fg(depth_mm, self._fg_weak_limit)
+            self._still_now = self._still.update(depth_mm)
             connected = self._scene_people(depth_mm, weak, exo, protected, cand, seeds, objects, uncertain, rgb)
         elif cfg.bridge_px > 0:
             # connect across thin gaps (invalid-depth lines at depth steps), then keep only pixels that
@@ -608,9 +641,6 @@ class HumanMasker:
         np.minimum(self._age, 254, out=self._age)  # in place, saturating at 255 ("long ago")
         np.add(self._age, 1, out=self._age)
         recent = fg & (self._age <= cfg.persist_frames) & ~objects
-        if cfg.scene_rule:
-            # a kept surface lying where a human just was is the likeliest miss: report it
-            uncertain |= objects & (self._age <= cfg.persist_frames)
         np.copyto(self._age, 0, where=connected)
         hands = dilate(connected | recent, cfg.human_dilate_px)
         hands &= ~objects  # the dilation grows into the background and depth edges, never into an object
@@ -665,12 +695,13 @@ class HumanMasker:
         held = np.zeros(n, dtype=bool)
         if prot is not None and prot.any():
             held = count(scene_contact(core, prot)) > 0
+        size = np.bincount(labels.ravel(), minlength=n)
         remembered = np.zeros(n, dtype=bool)
         if self._objects_prev is not None:
             prev, prev_d = self._objects_prev[box], self._objects_depth_prev[box].astype(np.int32)
             di = d.astype(np.int32)
             same = core & prev & (np.abs(di - prev_d) <= cfg.edge_tol_mm + cfg.edge_tol_frac * di)
-            remembered = 2 * count(same) >= np.bincount(labels.ravel(), minlength=n)
+            remembered = 2 * count(same) >= size
         person &= ~(held | remembered)
         tall = np.zeros(n, dtype=bool)
         too_tall = np.zeros(n, dtype=bool)
@@ -708,7 +739,9 @@ class HumanMasker:
             small &= ~pocket
         kept = ~person & (~small | held | remembered)  # a remembered object stays one, however little shows
         kept[0] = False
-        barely = contact < 4 * cfg.min_contact_px
+        barely = (contact >= cfg.min_contact_px) & (contact < 2 * cfg.min_contact_px)  # rests on a few pixels only
+        # a kept surface a quarter of which was a person a moment ago is the likeliest miss
+        was_person = 4 * count(core & (self._age[box] < cfg.persist_frames)) >= size
         people = person[labels]
         kept_px = kept[labels]
         # rim pixels of a depth edge go to the surface they continue (a hand's outline is the hand)
@@ -733,7 +766,14 @@ class HumanMasker:
             people |= holes
         human[box] = people
         objects_out[box] = kept_px
-        unsure = (kept & (border | tall | barely | (remembered & (contact < cfg.min_contact_px))))[labels]
+        floating = contact < cfg.min_contact_px
+        # remembered but floating or barely resting: sure once it has lain still a while (a toy at rest in
+        # the basket), unsure while it moves (what a person kept by mistake would do)
+        moving = 2 * count(core & (self._still_now[box] < STILL_SURE_FRAMES)) >= size
+        settled = remembered & ~moving  # an object at rest, however little of its support shows
+        unsure = kept & (border | tall | was_person | ((barely | (remembered & floating)) & ~settled))
+        unsure &= size >= 2 * cfg.min_component_px  # a few pixels are not worth a look
+        unsure = unsure[labels]
         uncertain_out[box] = kept_px & dilate(unsure, 1) if unsure.any() else unsure
         self._remember_objects(objects_out, depth_mm, protected)
         return human

@@ -144,12 +144,15 @@ def test_recently_human_surface_kept_is_reported() -> None:
     masker = _masker(bg)
     depth_hand, hit_hand = _cast([HAND])
     assert _run(masker, depth_hand).human[hit_hand == 1].all()
-    # next frame: something resting on the table where the forearm was
-    depth_obj, hit_obj = _cast([((0.15, 0.80, 0.0), (0.80, 0.88, 0.08))])
+    # next frame: something resting on the table, half of it where the forearm was in the picture
+    depth_obj, hit_obj = _cast([((0.15, 0.84, 0.0), (0.80, 0.92, 0.12))])
     m = _run(masker, depth_obj)
     overlap = (hit_obj == 1) & (hit_hand == 1)
-    assert overlap.any() and not m.human[overlap].any()
+    assert overlap.sum() > 0.4 * (hit_obj == 1).sum() and not m.human[overlap].any()
     assert m.uncertain[overlap].any()
+    # the same surface with no person there a moment before is sure
+    fresh = _run(_masker(bg), depth_obj)
+    assert not fresh.human[hit_obj == 1].any() and not fresh.uncertain.any()
 
 
 def test_depth_edges_mark_both_sides_of_a_jump_only() -> None:
