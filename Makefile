@@ -95,4 +95,4 @@ lint:
 	.venv/bin/ruff check .
 
 clean:
-	rm -rf outputs data/sample
+	rm -rf outputs data/sample data/sample_hard
