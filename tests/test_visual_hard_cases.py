@@ -59,36 +59,28 @@ def hard_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     return {"episodes": episodes, "human_cases": info["human_cases"], "object_cases": info["object_cases"]}
 
 
-def _human_left(run: dict, case: str) -> tuple[float, int]:
-    code = run["human_cases"][case]
-    left = total = 0
+def _share(run: dict, kind: str, case: str, masked: bool) -> tuple[float, int]:
+    """Share of a case's true pixels (``kind``: ``human`` or ``object``) that the mask takes (``masked``)
+    or leaves, and the case's pixel count over the episodes."""
+    code = run[f"{kind}_cases"][case]
+    hits = total = 0
     for ep in run["episodes"]:
-        sel = ep["human_case"] == code
+        sel = ep[f"{kind}_case"] == code
         total += int(sel.sum())
-        left += int((sel & ~ep["mask"]).sum())
-    return left / max(total, 1), total
-
-
-def _object_masked(run: dict, case: str) -> tuple[float, int]:
-    code = run["object_cases"][case]
-    masked = total = 0
-    for ep in run["episodes"]:
-        sel = ep["object_case"] == code
-        total += int(sel.sum())
-        masked += int((sel & ep["mask"]).sum())
-    return masked / max(total, 1), total
+        hits += int((sel & (ep["mask"] if masked else ~ep["mask"])).sum())
+    return hits / max(total, 1), total
 
 
 @pytest.mark.parametrize("case", ["border_hand", "torso_head", "loose_sleeve", "exo_arm"])
 def test_every_human_case_is_removed(hard_run: dict, case: str) -> None:
-    left, total = _human_left(hard_run, case)
+    left, total = _share(hard_run, "human", case, masked=False)
     assert total > 10_000, f"the sample has too few {case} pixels to test"
     assert left <= HUMAN_LEFT_MAX, f"{case}: {left:.4%} of {total} true human pixels left unmasked"
 
 
 @pytest.mark.parametrize("case", ["toy", "held", "pushed"])
 def test_every_object_case_is_kept(hard_run: dict, case: str) -> None:
-    masked, total = _object_masked(hard_run, case)
+    masked, total = _share(hard_run, "object", case, masked=True)
     assert total > 1_000, f"the sample has too few {case} pixels to test"
     assert masked <= OBJECT_MASKED_MAX[case], f"{case}: {masked:.2%} of {total} true object pixels masked"
 
