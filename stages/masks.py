@@ -698,9 +698,12 @@ class HumanMasker:
         size = np.bincount(labels.ravel(), minlength=n)
         remembered = np.zeros(n, dtype=bool)
         if self._objects_prev is not None:
-            prev, prev_d = self._objects_prev[box], self._objects_depth_prev[box].astype(np.int32)
-            di = d.astype(np.int32)
-            same = core & prev & (np.abs(di - prev_d) <= cfg.edge_tol_mm + cfg.edge_tol_frac * di)
+            # at the same depth as then (within the edge tolerance, whole mm; OpenCV uint16: 5x numpy int32)
+            d16 = np.ascontiguousarray(d)
+            tol = cv2.addWeighted(d16, cfg.edge_tol_frac, d16, 0.0, cfg.edge_tol_mm, dtype=cv2.CV_16U)
+            near = cv2.compare(cv2.absdiff(d16, np.ascontiguousarray(self._objects_depth_prev[box])), tol,
+                               cv2.CMP_LE)
+            same = core & self._objects_prev[box] & (near > 0)
             remembered = 2 * count(same) >= size
         person &= ~(held | remembered)
         tall = np.zeros(n, dtype=bool)
