@@ -164,7 +164,7 @@ def uncertain_summary(uncertain_mask: Any, top: int = 5) -> dict[str, Any]:
     frames with any unsure pixel, their share, total and largest pixel counts, the worst frames."""
     import numpy as np
 
-    counts = np.asarray([int(np.count_nonzero(m)) for m in uncertain_mask], dtype=np.int64)
+    counts = np.count_nonzero(np.asarray(uncertain_mask), axis=(1, 2)).astype(np.int64)
     n = len(counts)
     worst = [int(i) for i in np.argsort(-counts, kind="stable")[:top] if counts[i] > 0]
     frames = int(np.count_nonzero(counts))

@@ -271,11 +271,13 @@ class EpisodeSink:
 
         qa = EpisodeQA(self.qa_dir, f"episode_{episode_index:03d}", fps=self.report.fps or 10,
                        n_frames=visual.rgb.shape[0])
+        uncertain = visual.uncertain_mask
+        if uncertain is not None and len(uncertain) != visual.rgb.shape[0]:
+            uncertain = None
         for i in range(visual.rgb.shape[0]):
             robot = None if visual.robot_mask is None else visual.robot_mask[i]
-            uncertain = getattr(visual, "uncertain_mask", None)
             qa.add(i, ingested.rgb[i], visual.rgb[i], visual.human_mask[i], robot, visual.depth_mm[i],
-                   None if uncertain is None or len(uncertain) != visual.rgb.shape[0] else uncertain[i])
+                   None if uncertain is None else uncertain[i])
         video, sheet = qa.close()
         self.report.qa.append({"episode": episode_index, "video": str(video.relative_to(self.qa_dir.parent)),
                                "sheet": str(sheet.relative_to(self.qa_dir.parent))})

@@ -624,8 +624,9 @@ class HumanMasker:
         uncertain = np.zeros(cand.shape, dtype=bool)
         if cfg.scene_rule:
             weak = _fg(depth_mm, self._fg_weak_limit)
-            self._still_now = self._still.update(depth_mm)
-            connected = self._scene_people(depth_mm, weak, exo, protected, cand, seeds, objects, uncertain, rgb)
+            still = self._still.update(depth_mm)
+            connected = self._scene_people(depth_mm, weak, exo, protected, cand, seeds, objects, uncertain, still,
+                                           rgb)
         elif cfg.bridge_px > 0:
             # connect across thin gaps (invalid-depth lines at depth steps), then keep only pixels that
             # are foreground or have no reading: the bridge itself is not evidence of a human
@@ -651,7 +652,7 @@ class HumanMasker:
 
     def _scene_people(self, depth_mm: np.ndarray, weak_fg: np.ndarray, exo: np.ndarray, protected: np.ndarray | None,
                       cand: np.ndarray, seeds: np.ndarray, objects_out: np.ndarray, uncertain_out: np.ndarray,
-                      rgb: np.ndarray | None = None) -> np.ndarray:
+                      still: np.ndarray, rgb: np.ndarray | None = None) -> np.ndarray:
         """The human pixels by the scene rule; fills the kept objects and the uncertain ones.
 
         Surfaces are the depth-edge-free components of the weak foreground (``weak_fg``, in front by
@@ -665,7 +666,8 @@ class HumanMasker:
         * touching the exoskeleton's handles, or floating (no contact with the scene): a person;
         * else (resting on the scene, low): an object.
 
-        Works on the candidates' bounding box grown by a margin for the weak band.
+        ``still``: frames each pixel's depth has stayed put (:meth:`DepthStability.update`). Works on the
+        candidates' bounding box grown by a margin for the weak band.
         """
         cfg = self.config
         human = np.zeros(cand.shape, dtype=bool)
@@ -772,7 +774,7 @@ class HumanMasker:
         floating = contact < cfg.min_contact_px
         # remembered but floating or barely resting: sure once it has lain still a while (a toy at rest in
         # the basket), unsure while it moves (what a person kept by mistake would do)
-        moving = 2 * count(core & (self._still_now[box] < STILL_SURE_FRAMES)) >= size
+        moving = 2 * count(core & (still[box] < STILL_SURE_FRAMES)) >= size
         settled = remembered & ~moving  # an object at rest, however little of its support shows
         unsure = kept & (border | tall | was_person | ((barely | (remembered & floating)) & ~settled))
         unsure &= size >= 2 * cfg.min_component_px  # a few pixels are not worth a look
