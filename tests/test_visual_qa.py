@@ -38,3 +38,23 @@ def test_mask_panel_tints_human_and_outlines_robot() -> None:
     p = mask_panel(rgb, human, robot)
     assert p[3, 3, 0] > p[3, 3, 1]  # red tint
     assert tuple(p[10, 12]) == (40, 255, 40) and tuple(p[14, 14]) == (60, 60, 60)  # outline only
+
+
+def test_sheet_gets_a_row_for_the_most_unsure_frame(tmp_path: Path) -> None:
+    """Sampled rows are frames 0, 3, 6; frame 4 has the most unsure pixels and gets a last row, yellow."""
+    n, h, w = 7, 72, 128
+    qa = EpisodeQA(tmp_path, "episode_000", fps=10, n_frames=n, sheet_rows=3)
+    for i in range(n):
+        rgb = np.full((h, w, 3), 100, np.uint8)
+        unsure = np.zeros((h, w), bool)
+        if i in (2, 4):
+            unsure[20:40 if i == 4 else 24, 20:60] = True  # frame 4: 800 px, frame 2: 160 px
+        qa.add(i, rgb, rgb, np.zeros((h, w), bool), None, np.full((h, w), 1000, np.uint16), unsure)
+    _, sheet = qa.close()
+    img = cv2.imread(str(sheet))[..., ::-1]
+    assert img.shape == (4 * (h // 2), 4 * (w // 2), 3)
+    last = img[3 * (h // 2):, w // 2:w]  # the masks panel of the extra row
+    r, g, b = (int(v) for v in last[18, 25])
+    assert r > 150 and g > 140 and b < 100  # yellow where unsure
+    p = mask_panel(np.full((8, 8, 3), 100, np.uint8), np.zeros((8, 8), bool), None, np.ones((8, 8), bool))
+    assert p[0, 0, 0] > 150 and p[0, 0, 2] < 100
