@@ -13,7 +13,6 @@ Pipeline per observation (one RGB-D frame):
 from __future__ import annotations
 
 import contextvars
-import json
 import logging
 from collections import deque
 from pathlib import Path
@@ -27,6 +26,7 @@ from torch import Tensor, nn
 
 from .aligner import SpatialAligner
 from .configuration_rise2 import RISE2Config
+from .dataset_meta import read_camera_intrinsics
 from .dense import DenseEncoder
 from .diffusion import ConditionalUnet1D, DDIMSchedule, masked_mse
 from .pointcloud import crop_mask, depth_to_points, pooled_point_map, resize_depth, scale_intrinsics, voxelize
@@ -40,14 +40,6 @@ _LOADING_CHECKPOINT: contextvars.ContextVar[bool] = contextvars.ContextVar("rise
 
 #: Mean depth above which "auto" decides the dataset delivers millimetres.
 _AUTO_MM_THRESHOLD = 20.0
-
-
-def read_airexo_intrinsics(root: str | Path) -> tuple[int, int, list[list[float]]]:
-    """(width, height, K) from `<root>/meta/airexo.json`."""
-    path = Path(root) / "meta" / "airexo.json"
-    cam = json.loads(path.read_text())["camera"]
-    K = [[float(v) for v in row] for row in cam["K"]]
-    return int(cam["width"]), int(cam["height"]), K
 
 
 def _stat_mean(stats: dict[str, Any] | None, key: str) -> float | None:
@@ -308,13 +300,13 @@ class RISE2Policy(PreTrainedPolicy):
                 config.depth_unit = "mm" if mean > _AUTO_MM_THRESHOLD else "m"
         if config.camera_K is None:
             root = getattr(meta, "root", None)
-            path = Path(root) / "meta" / "airexo.json" if root is not None else None
-            if path is None or not path.exists():
+            geometry = read_camera_intrinsics(root) if root is not None else None
+            if geometry is None:
                 raise ValueError(
                     "camera intrinsics unknown: give a dataset with meta/airexo.json or set "
                     "--policy.camera_K / camera_width / camera_height"
                 )
-            config.camera_width, config.camera_height, config.camera_K = read_airexo_intrinsics(root)
+            config.camera_width, config.camera_height, config.camera_K = geometry
         if config.camera_width is None or config.camera_height is None:
             _, h, w = visual[config.depth_key].shape
             config.camera_width, config.camera_height = int(w), int(h)
