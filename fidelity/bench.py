@@ -76,7 +76,7 @@ def run(dataset_dir: Path, out_dir: Path, episodes: int | None, visual_cfg: Any)
                                                                    axis=1) for a in config.arm_names], axis=1),
                                     gt["joints"].astype(np.float64))
             acc = evaluate_visual(vis, gt, frames, FidelityAccumulator(human_legend=legends[0],
-                                                                       object_legend=legends[1]))
+                                                                       object_legend=legends[1]), input_rgb=ep.rgb)
             total.merge(acc)
             row["fidelity"] = acc.summary()
         per_episode.append(row)

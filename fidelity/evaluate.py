@@ -111,18 +111,56 @@ def align_monotone(query: np.ndarray, reference: np.ndarray) -> np.ndarray:
 
 
 def evaluate_visual(visual: VisualEpisode, gt: dict[str, np.ndarray], frames: np.ndarray | None = None,
-                    acc: FidelityAccumulator | None = None) -> FidelityAccumulator:
+                    acc: FidelityAccumulator | None = None, input_rgb: np.ndarray | None = None
+                    ) -> FidelityAccumulator:
     """Accumulate metrics of an in-memory :class:`VisualEpisode` against one ground-truth episode.
 
     ``frames``: the ground-truth frame index of each visual frame (default: the same index).
+    ``input_rgb`` (N, H, W, 3): the frames the adaptor was given (the ingested episode's ``rgb``), for
+    the passed-through object test (:class:`FidelityAccumulator`).
     """
     acc = acc or FidelityAccumulator()
     idx = np.arange(len(visual.rgb)) if frames is None else np.asarray(frames)
     for i, k in enumerate(idx):
         acc.add(visual.rgb[i], gt["robot_rgb"][k], gt["human_mask"][k],
                 None if visual.robot_mask is None else visual.robot_mask[i], gt["robot_mask"][k],
-                visual.depth_mm[i], gt["robot_depth_mm"][k], **frame_truth(gt, k))
+                visual.depth_mm[i], gt["robot_depth_mm"][k], **frame_truth(gt, k),
+                input_rgb=None if input_rgb is None else input_rgb[i])
     return acc
+
+
+class RecordedInput:
+    """The recorded colour frames of a dataset folder's episodes, as the adaptor receives them (ingest).
+
+    Episode ``n`` is the ``n``-th episode span over the recordings in order (the order the sample writes
+    its ground truth in); a ground-truth frame is found by its colour stamp. Ingests one episode at a
+    time (the last one is kept).
+    """
+
+    def __init__(self, dataset_dir: Path) -> None:
+        from schemas.calibration import load_calibration
+        from schemas.config import DatasetPaths, load_dataset_config
+        from stages.ingest import robot_joint_lower_rad, scan_episodes
+
+        paths = DatasetPaths(Path(dataset_dir))
+        self._config = load_dataset_config(paths.dataset_yaml)
+        self._calibration = load_calibration(paths.calibration_yaml)
+        self._lower = robot_joint_lower_rad(self._config)
+        self._spans = [span for f in paths.recordings() for span in scan_episodes(f)]
+        self._episode: tuple[int, dict[int, int], np.ndarray] | None = None
+
+    def frame(self, episode: int, stamp_ns: int) -> np.ndarray | None:
+        """The input colour frame (H, W, 3) uint8 of ``episode`` stamped ``stamp_ns``; None if not there."""
+        from stages.ingest import ingest_episode
+
+        if episode >= len(self._spans):
+            return None
+        if self._episode is None or self._episode[0] != episode:
+            self._episode = None  # free the previous episode's frames first
+            ep = ingest_episode(self._spans[episode], self._config, self._calibration, self._lower)
+            self._episode = (episode, {int(t): i for i, t in enumerate(ep.stamps_ns)}, ep.rgb)
+        i = self._episode[1].get(int(stamp_ns))
+        return None if i is None else self._episode[2][i]
 
 
 @dataclass
@@ -264,11 +302,15 @@ def evaluate_dataset(dataset_dir: Path, converted_root: Path, max_episodes: int 
     total = FidelityAccumulator(human_legend=human_legend, object_legend=object_legend)
     per_episode = []
     gts = [dict(np.load(f)) for f in gt_files] if len(gt_files) != len(episodes) else None
+    # a ground-truth-only folder (no recordings to read): objects are judged by truth colour and depth alone
+    recorded = RecordedInput(dataset_dir) if (Path(dataset_dir) / "dataset.yaml").is_file() else None
     for n, ep in enumerate(episodes[:max_episodes]):
         if gts is None:
+            gt_index = n
             gt = dict(np.load(gt_files[n]))
         else:  # episodes were filtered out: pick the ground truth whose joints match best
-            gt = min(gts, key=lambda g: _joint_distance(ep.joints, g["joints"]))
+            gt_index = min(range(len(gts)), key=lambda j: _joint_distance(ep.joints, gts[j]["joints"]))
+            gt = gts[gt_index]
         frames = align_monotone(ep.joints.astype(np.float64), gt["joints"].astype(np.float64))
         acc = FidelityAccumulator(human_legend=human_legend, object_legend=object_legend)
         for i, rgb, depth in ep.frames():
@@ -276,8 +318,11 @@ def evaluate_dataset(dataset_dir: Path, converted_root: Path, max_episodes: int 
             robot = None
             if silhouette is not None:
                 robot = visible_robot(silhouette.depth_m(ep.joints[i]), depth)
+            given = None
+            if recorded is not None and "stamps_ns" in gt:
+                given = recorded.frame(gt_index, int(gt["stamps_ns"][k]))
             acc.add(rgb, gt["robot_rgb"][k], gt["human_mask"][k], robot, gt["robot_mask"][k], depth,
-                    gt["robot_depth_mm"][k], **frame_truth(gt, k))
+                    gt["robot_depth_mm"][k], **frame_truth(gt, k), input_rgb=given)
         total.merge(acc)  # each frame is measured once, not once per accumulator
         per_episode.append({"episode_index": ep.index, **acc.summary()})
     return {**total.summary(), "episodes": per_episode}

@@ -41,7 +41,13 @@
     erased object (inpainted with what is behind it) has the wrong colour and the background's depth,
     so it still fails, except where the background lies within the tolerance of the object's surface
     (e.g. the bottom rim of an object standing on the table). A depth hole (0) is never kept by depth.
-    ``object_kept_depth_px``: pixels kept by depth only.
+    ``object_kept_depth_px``: pixels kept by depth only. Given the frame the adaptor was handed
+    (``input_rgb``: the recording as the camera delivered it), an object pixel the recording shows (not a
+    true human pixel) is also kept when the adapted colour is the input's within the same distance: the
+    adaptor passed it through. Without that, a camera with optical blur and flying depth pixels at
+    silhouettes fails an object's whole rim (its colour is mixed with the table's, its depth is neither)
+    though the adaptor left it alone. ``object_kept_input_px``: pixels kept by that test only;
+    ``object_kept_strict_frac``: the fraction without it (truth colour or depth only), reported beside.
 """
 
 from __future__ import annotations
@@ -287,6 +293,8 @@ class FidelityAccumulator:
     object_kept_px: np.ndarray = field(default_factory=_zeros)
     object_kept_depth_px: np.ndarray = field(default_factory=_zeros)
     """Per case code: kept pixels whose colour failed and depth passed (blurred rims, mostly)."""
+    object_kept_input_px: np.ndarray = field(default_factory=_zeros)
+    """Per case code: kept pixels that failed colour and depth but are the input frame's (passed through)."""
     object_case_psnr: dict[int, list[float]] = field(default_factory=dict)
     chroma_sigma_px: float = CHROMA_SIGMA_PX
 
@@ -304,6 +312,7 @@ class FidelityAccumulator:
         human_case: np.ndarray | None = None,
         object_case: np.ndarray | None = None,
         hidden_object_mask: np.ndarray | None = None,
+        input_rgb: np.ndarray | None = None,
     ) -> None:
         """One frame: adapted vs true colour, the true human/exo ``region``, robot masks and depths.
 
@@ -311,7 +320,8 @@ class FidelityAccumulator:
         ``depth_mm`` may be None likewise (no depth feature; objects are then judged by colour alone).
         ``recorded_rgb`` (the clean recorded frame) with ``human_case`` (H, W) uint8 codes gives the
         human metrics, ``object_case`` the object ones; older ground truth has neither and those metrics
-        stay empty.
+        stay empty. ``input_rgb`` (the recorded frame as the adaptor received it, sensor effects and all)
+        lets an object pixel count as kept where the adaptor passed it through.
         """
         self.frames += 1
         self.psnr_whole.append(psnr(rgb, true_rgb))
@@ -341,7 +351,7 @@ class FidelityAccumulator:
                                 true_robot_mask, hidden_object_mask)
             if object_case is not None:
                 self._add_object(rgb, true_rgb, ycc, true_ycc, object_case, true_robot_mask, region, depth_mm,
-                                 true_depth_mm)
+                                 true_depth_mm, None if input_rgb is None else codec_space(input_rgb, sigma))
 
     def _add_human(self, rgb: np.ndarray, true_rgb: np.ndarray, ycc: np.ndarray, true_ycc: np.ndarray,
                    recorded_ycc: np.ndarray, human_case: np.ndarray, true_robot_mask: np.ndarray,
@@ -379,8 +389,10 @@ class FidelityAccumulator:
 
     def _add_object(self, rgb: np.ndarray, true_rgb: np.ndarray, ycc: np.ndarray, true_ycc: np.ndarray,
                     object_case: np.ndarray, true_robot_mask: np.ndarray, region: np.ndarray,
-                    depth_mm: np.ndarray | None, true_depth_mm: np.ndarray) -> None:
-        """Object metrics of one frame (``*_ycc`` as in :meth:`_add_human`; ``region``: the true human)."""
+                    depth_mm: np.ndarray | None, true_depth_mm: np.ndarray,
+                    input_ycc: np.ndarray | None = None) -> None:
+        """Object metrics of one frame (``*_ycc`` as in :meth:`_add_human`; ``region``: the true human;
+        ``input_ycc``: the input frame's, for the passed-through test)."""
         self.object_frames += 1
         in_object = object_case > 0
         # a true robot pixel in front of an object is the robot's to get right, not the object's
@@ -394,9 +406,17 @@ class FidelityAccumulator:
             t = true_depth_mm[pool].astype(np.int32)
             # a hole (0) or no true surface (0) says nothing about the object: not kept by depth
             by_depth = ~kept & (a > 0) & (t > 0) & (np.abs(a - t) <= tol[pool])
+        passed = np.zeros_like(kept)
+        if input_ycc is not None:
+            # only where the recording shows the object: behind a true human the input shows the human
+            todo = ~(kept | by_depth) & ~region[pool]
+            if todo.any():
+                sel = np.flatnonzero(pool.ravel())[todo]
+                passed[todo] = _sq_dist_f(ycc.reshape(-1, 3)[sel], input_ycc.reshape(-1, 3)[sel]) <= OBJECT_KEPT_DIST**2
         self.object_px += _codes_bincount(codes)
-        self.object_kept_px += _codes_bincount(codes[kept | by_depth])
+        self.object_kept_px += _codes_bincount(codes[kept | by_depth | passed])
         self.object_kept_depth_px += _codes_bincount(codes[by_depth])
+        self.object_kept_input_px += _codes_bincount(codes[passed])
         self._append_case_psnr(self.object_case_psnr, codes, _sq_dist(rgb[pool], true_rgb[pool]))
 
     def merge(self, other: FidelityAccumulator) -> None:
@@ -407,7 +427,7 @@ class FidelityAccumulator:
             setattr(self, name, getattr(self, name) + getattr(other, name))
         for name in ("human_px", "human_indistinct_px", "human_left_px", "human_other_px", "human_hidden_px",
                      "object_px",
-                     "object_kept_px", "object_kept_depth_px"):
+                     "object_kept_px", "object_kept_depth_px", "object_kept_input_px"):
             getattr(self, name)[:] += getattr(other, name)
         self.depth.counts += other.depth.counts
         self.depth_region.counts += other.depth_region.counts
@@ -464,6 +484,9 @@ class FidelityAccumulator:
             "object_px": int(self.object_px.sum()) if obj else None,
             "object_kept_px": int(self.object_kept_px.sum()) if obj else None,
             "object_kept_depth_px": int(self.object_kept_depth_px.sum()) if obj else None,
+            "object_kept_input_px": int(self.object_kept_input_px.sum()) if obj else None,
+            "object_kept_strict_frac": _frac(int((self.object_kept_px - self.object_kept_input_px).sum()),
+                                             int(self.object_px.sum())) if obj else float("nan"),
         }
         cases: dict[str, Any] = {"human": None, "object": None}
         if human:
@@ -480,7 +503,10 @@ class FidelityAccumulator:
                 name: {"code": c, "object_kept_frac": _frac(int(self.object_kept_px[c]), int(self.object_px[c])),
                        "psnr_object_db": mean(self.object_case_psnr.get(c, [])),
                        "px": int(self.object_px[c]), "kept_px": int(self.object_kept_px[c]),
-                       "kept_depth_px": int(self.object_kept_depth_px[c])}
+                       "kept_depth_px": int(self.object_kept_depth_px[c]),
+                       "kept_input_px": int(self.object_kept_input_px[c]),
+                       "object_kept_strict_frac": _frac(int(self.object_kept_px[c] - self.object_kept_input_px[c]),
+                                                        int(self.object_px[c]))}
                 for name, c in _case_names(self.object_legend, self.object_px)}
         out["cases"] = cases
         return out

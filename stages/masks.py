@@ -80,6 +80,10 @@ class MaskConfig:
         a person (a forearm rises towards the shoulder, a torso stands beside the table).
     uncertain_height_frac: kept surfaces taller than this fraction of ``object_max_height_m`` are
         reported as uncertain (as are kept ones touching the image border or barely resting).
+    plate_tol: the human mask's dilation does not take a pixel whose colour is within this (8-bit
+        levels, every channel) of what the pixel showed when the scene there last lay still (the
+        still-scene plate): the foot of a toy behind a passing forearm is not the forearm's outline.
+        0: off. Needs the scene rule (its depth stillness).
     """
 
     exo_dilate_px: int = 3
@@ -100,6 +104,7 @@ class MaskConfig:
     min_contact_px: int = 3
     object_max_height_m: float = 0.25
     uncertain_height_frac: float = 0.6
+    plate_tol: int = 24
 
 
 class PersonSegmenter(Protocol):
@@ -350,6 +355,9 @@ def median_nonzero(stack_mm: np.ndarray) -> np.ndarray:
 _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 STILL_SURE_FRAMES = 12
 """A remembered object whose depth has stayed put this many frames (1 s at 12 Hz) is at rest: not unsure."""
+PLATE_STILL_FRAMES = 3
+"""Frames a pixel's depth must have stayed put before the still-scene plate learns its colour (as the
+inpainter's ``still_frames``)."""
 
 
 def _closer_in_colour(rgb: np.ndarray, pixels: np.ndarray, region_a: np.ndarray, region_b: np.ndarray,
@@ -421,6 +429,33 @@ def same_surface_neighbours(region: np.ndarray, pixels: np.ndarray, depth_mm: np
         same = flat_r[j] & (d_j > 0) & (np.abs(d_self - d_j) <= tol_mm + tol_frac * np.minimum(d_self, d_j))
         hit[inside] |= same
     out.ravel()[idx[hit]] = True
+    return out
+
+
+def free_exo_ring(ring: np.ndarray, objects: np.ndarray, exo_silhouette: np.ndarray, depth_mm: np.ndarray,
+                  rgb: np.ndarray, steps: int, tol_mm: float, tol_frac: float) -> np.ndarray:
+    """The pixels of the exoskeleton's dilation ring that are a kept object's.
+
+    The ring covers calibration error, so it also covers the rim of a toy in the gripper or behind a
+    link. A ring pixel is the object's when it continues the object's surface (reached from it in up
+    to ``steps`` 4-neighbour steps, no depth edge crossed, depth holes crossed) and its colour is
+    nearer the object's around it than the exoskeleton's: depth alone cannot tell a finger from the
+    toy it touches.
+    """
+    out = np.zeros(ring.shape, dtype=bool)
+    if not ring.any() or not objects.any():
+        return out
+    holes = ring & (depth_mm == 0)  # a stereo shadow on the object beside a link: the colour decides
+    front = objects
+    for _ in range(steps):
+        step = same_surface_neighbours(front, ring & ~out, depth_mm, tol_mm, tol_frac)
+        step |= holes & ~out & cv2.dilate(_as_u8(front), _CROSS).view(bool)
+        if not step.any():
+            break
+        out |= step
+        front = step
+    if out.any():
+        out &= _closer_in_colour(rgb, out, objects, exo_silhouette, 2 * steps + 3)
     return out
 
 
@@ -587,6 +622,9 @@ class HumanMasker:
         self._objects_depth_prev: np.ndarray | None = None
         # how long each pixel's depth has stayed put: a remembered object at rest is sure, a moving one is not
         self._still = DepthStability(*self.background_mm.shape, cfg.edge_tol_mm, cfg.edge_tol_frac)
+        # the still-scene plate: each pixel's colour when it last lay still with no person on it
+        self._plate = np.zeros((*self.background_mm.shape, 3), dtype=np.uint8)
+        self._plate_ok = np.zeros(self.background_mm.shape, dtype=bool)
 
     def __call__(
         self,
@@ -622,11 +660,18 @@ class HumanMasker:
             cand &= ~protected
         objects = np.zeros(cand.shape, dtype=bool)
         uncertain = np.zeros(cand.shape, dtype=bool)
+        still = None
         if cfg.scene_rule:
             weak = _fg(depth_mm, self._fg_weak_limit)
             still = self._still.update(depth_mm)
             connected = self._scene_people(depth_mm, weak, exo, protected, cand, seeds, objects, uncertain, still,
                                            rgb)
+            if cfg.exo_dilate_px > 0:
+                keep = objects if protected is None else objects | protected
+                freed = free_exo_ring(exo & ~exo_mask, keep, exo_mask, depth_mm, rgb, cfg.exo_dilate_px,
+                                      cfg.edge_tol_mm, cfg.edge_tol_frac)
+                exo &= ~freed
+                objects |= freed
         elif cfg.bridge_px > 0:
             # connect across thin gaps (invalid-depth lines at depth steps), then keep only pixels that
             # are foreground or have no reading: the bridge itself is not evidence of a human
@@ -644,11 +689,31 @@ class HumanMasker:
         recent = fg & (self._age <= cfg.persist_frames) & ~objects
         np.copyto(self._age, 0, where=connected)
         hands = dilate(connected | recent, cfg.human_dilate_px)
+        if still is not None and cfg.plate_tol > 0:
+            self._trim_to_plate(hands, connected | recent, rgb)
         hands &= ~objects  # the dilation grows into the background and depth edges, never into an object
         if protected is not None:
             hands &= ~protected
         uncertain &= ~hands
-        return MaskResult(human=hands | exo, exo=exo, hands=hands & ~exo, uncertain=uncertain)
+        human = hands | exo
+        if still is not None and cfg.plate_tol > 0:
+            # learn the scene where it lies still and no person is: what the dilation ring is compared with
+            learn = cv2.compare(still, PLATE_STILL_FRAMES, cv2.CMP_GE)
+            np.copyto(learn, 0, where=human)
+            cv2.copyTo(rgb, learn, self._plate)
+            np.logical_or(self._plate_ok, learn, out=self._plate_ok)
+        return MaskResult(human=human, exo=exo, hands=hands & ~exo, uncertain=uncertain)
+
+    def _trim_to_plate(self, hands: np.ndarray, grown_from: np.ndarray, rgb: np.ndarray) -> None:
+        """Drop (in place) the pixels the dilation added to ``hands`` that look as the still scene did there."""
+        ring = hands & ~grown_from & self._plate_ok
+        idx = np.flatnonzero(ring)
+        if idx.size == 0:
+            return
+        now = rgb.reshape(-1, 3)[idx].astype(np.int16)
+        then = self._plate.reshape(-1, 3)[idx]
+        same = np.abs(now - then).max(axis=1) <= self.config.plate_tol
+        hands.ravel()[idx[same]] = False
 
     def _scene_people(self, depth_mm: np.ndarray, weak_fg: np.ndarray, exo: np.ndarray, protected: np.ndarray | None,
                       cand: np.ndarray, seeds: np.ndarray, objects_out: np.ndarray, uncertain_out: np.ndarray,

@@ -454,3 +454,31 @@ def test_human_pixels_hiding_an_object_are_counted_apart() -> None:
     assert s["human_left_frac"] == 1 / 5
     assert s["cases"]["human"]["exo_arm"]["hidden_px"] == 1
     assert s["cases"]["human"]["exo_arm"]["human_left_frac"] == 0.0
+
+
+def test_object_passed_through_is_kept_only_where_the_recording_shows_it() -> None:
+    """A blurred rim with flying depth fails truth colour and depth, yet the adaptor passed it through: kept.
+    The same pass-through where a true human covers the object (the input shows the hand) is not."""
+    h, w = 1, 4
+    truth = np.full((h, w, 3), TRUTH, np.uint8)
+    object_case = np.ones((h, w), np.uint8)
+    given = truth.copy()
+    given[0, :] = TRUTH + 60  # the camera's mixed rim colour (or, at (0,3), the hand over the toy)
+    adapted = given.copy()
+    adapted[0, 2] = TRUTH - 60  # inpainted with something else: neither truth nor input
+    region = np.zeros((h, w), bool)
+    region[0, 3] = True  # the true human covers this object pixel in the recording
+    true_depth = np.full((h, w), 1000, np.uint16)
+    flying = np.full((h, w), 1100, np.uint16)  # 100 mm off: fails the depth test
+    no = np.zeros((h, w), bool)
+    acc = _exact(object_legend=OBJECT_LEGEND)
+    acc.add(adapted, truth, region, None, no, flying, true_depth, object_case=object_case, input_rgb=given)
+    s = acc.summary()
+    # (0,0), (0,1) passed through; (0,2) changed; (0,3) passed through but it is the human there
+    assert s["object_kept_px"] == 2 and s["object_kept_input_px"] == 2 and s["object_kept_depth_px"] == 0
+    assert s["object_kept_frac"] == 2 / 4 and s["object_kept_strict_frac"] == 0.0
+    toy = s["cases"]["object"]["toy"]
+    assert toy["kept_input_px"] == 2 and toy["object_kept_strict_frac"] == 0.0
+    without = _exact(object_legend=OBJECT_LEGEND)
+    without.add(adapted, truth, region, None, no, flying, true_depth, object_case=object_case)
+    assert without.summary()["object_kept_px"] == 0 and without.summary()["object_kept_input_px"] == 0

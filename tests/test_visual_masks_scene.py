@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.masks import HumanMasker, MaskConfig, SupportPlane, depth_edges, fit_support_plane
+from stages.masks import HumanMasker, MaskConfig, SupportPlane, depth_edges, fit_support_plane, free_exo_ring
 
 H, W = 120, 160
 K = np.array([[120.0, 0.0, 80.0], [0.0, 120.0, 60.0], [0.0, 0.0, 1.0]])
@@ -186,3 +186,71 @@ def test_depth_edges_equal_a_plain_numpy_reference() -> None:
         eb |= jump
     assert ref.sum() > 100
     assert (depth_edges(depth, 10.0, 0.02) == ref).all()
+
+
+def _plate_scene() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A flat scene at 1 m with a toy at 950 mm that is part of the episode's background (it lay still),
+    and a frame where a floating hand (700 mm) ends right beside the toy, its skin colour one row wider
+    than its depth (depth edges lag colour edges). Returns (background, still rgb, hand depth, hand rgb,
+    toy mask)."""
+    h, w = 60, 80
+    bg = np.full((h, w), 1000, np.uint16)
+    toy = np.zeros((h, w), bool)
+    toy[20:40, 30:46] = True
+    bg[toy] = 950
+    still_rgb = np.full((h, w, 3), 100, np.uint8)
+    still_rgb[toy] = (40, 60, 200)
+    depth = bg.copy()
+    depth[25:36, 46:] = 700  # the hand, out of the right border, touching the toy's right side
+    rgb = still_rgb.copy()
+    rgb[24:36, 46:] = (200, 160, 140)  # row 24: skin colour at the background's depth
+    return bg, still_rgb, depth, rgb, toy
+
+
+def _plate_run(plate_tol: int) -> np.ndarray:
+    bg, still_rgb, depth, rgb, _ = _plate_scene()
+    h, w = bg.shape
+    masker = HumanMasker(bg, 100.0, MaskConfig(exo_dilate_px=0, human_dilate_px=2, plate_tol=plate_tol))
+    none = np.zeros((h, w), bool)
+    for _ in range(4):  # the scene lies still: the plate learns it
+        masker(still_rgb, bg, none, none, np.zeros((h, w), np.float32))
+    return masker(rgb, depth, none, none, np.zeros((h, w), np.float32)).human
+
+
+def test_dilation_spares_what_looks_as_the_still_scene_did() -> None:
+    _, _, _, _, toy = _plate_scene()
+    human = _plate_run(plate_tol=24)
+    assert human[25:36, 46:].all()  # the hand
+    assert human[24, 48:].all()  # its colour halo above the depth edge is still the person
+    assert not (human & toy).any()  # the toy beside it keeps every pixel
+    assert not human[23, 50:].any()  # the table the dilation reaches above the halo looks as before
+    # without the plate the dilation takes the toy's two columns beside the hand (the test can fail)
+    plain = _plate_run(plate_tol=0)
+    assert plain[25:36, 44:46].all() and plain[23, 50:].all()
+
+
+def test_exo_ring_pixels_continuing_an_object_are_freed() -> None:
+    """A toy touching a finger at the finger's depth: the ring over the toy (its colour, its depth, or a hole)
+    is the toy's; ring pixels of the finger's colour, or of another surface, stay exoskeleton."""
+    h, w = 9, 30
+    depth = np.full((h, w), 1500, np.uint16)
+    rgb = np.full((h, w, 3), 100, np.uint8)
+    silhouette = np.zeros((h, w), bool)
+    silhouette[:, 12:20] = True  # the rendered finger
+    depth[:, 12:20] = 800
+    rgb[:, 12:20] = (30, 30, 30)
+    depth[:, 0:12] = 805  # the toy, touching the finger, at its depth
+    rgb[:, 0:12] = (40, 60, 200)
+    depth[4, 11] = 0  # a stereo shadow on the toy beside the finger
+    rgb[2, 11] = (30, 30, 30)  # the finger's true outline one pixel wider than the render
+    objects = np.zeros((h, w), bool)
+    objects[:, 0:9] = True  # the kept surface stops at the ring
+    ring = np.zeros((h, w), bool)
+    ring[:, 9:12] = True
+    ring[:, 20:23] = True  # beyond the finger: the table, 700 mm behind
+    freed = free_exo_ring(ring, objects, silhouette, depth, rgb, 3, 10.0, 0.02)
+    expect = np.zeros((h, w), bool)
+    expect[:, 9:12] = True
+    expect[2, 11] = False  # finger-coloured: stays exoskeleton
+    assert np.array_equal(freed, expect)
+    assert not free_exo_ring(ring, np.zeros((h, w), bool), silhouette, depth, rgb, 3, 10.0, 0.02).any()
