@@ -39,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="%(message)s")
     logging.getLogger("compare").setLevel(logging.DEBUG if args.debug else logging.INFO)
     from compare.core import compare_datasets
+    from compare.report import differing
 
     try:
         res = compare_datasets(args.a, args.b, args.out, max_frames=args.max_frames, max_episodes=args.max_episodes,
@@ -57,10 +58,13 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"C2ST accuracy (0.5 = indistinguishable): image {fmt('image')}, depth {fmt('depth')}, "
           f"state {fmt('state')}, action {fmt('action')}")
-    for row in res["top_distances"][:3]:
+    diff = differing(res)
+    for row in diff[:3]:
         w1n = row["w1_norm"]
         print(f"  most different: {row['feature']} / {row['dim']}: W1 {row['w1']:.4g}"
               + (f" ({w1n:.2f} sigma)" if w1n is not None else ""))
+    if res["top_distances"] and not diff:
+        print("  no dimension differs (W1 = 0 in every dimension compared)")
     if res["schema"]["differences"]:
         print("  schema: " + "; ".join(res["schema"]["differences"][:5]))
     print(f"wrote {args.out}/compare.json" + (f" and {res['report']}" if res.get("report") else ""))

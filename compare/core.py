@@ -203,6 +203,18 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def distinct_labels(label: str, spec_a: str, spec_b: str) -> tuple[str, str]:
+    """Two different names for two datasets that would both be called ``label`` (e.g. two ``sample`` folders).
+
+    The parent folders when they tell the two apart (``outputs/sample`` vs ``teleop/sample``), else the
+    sides: ``sample (A)`` / ``sample (B)`` (captions add no second "A:" to these).
+    """
+    pa, pb = Path(spec_a).parent.name, Path(spec_b).parent.name
+    if pa and pb and pa != pb:
+        return f"{pa}/{label}", f"{pb}/{label}"
+    return f"{label} (A)", f"{label} (B)"
+
+
 def compare_datasets(a: Any, b: Any, out_dir: str | Path, *, max_frames: int = 400, max_episodes: int | None = None,
                      seed: int = 0, label_a: str | None = None, label_b: str | None = None, report: bool = True,
                      workspace_margin_m: float = DEFAULT_MARGIN_M,
@@ -234,7 +246,7 @@ def compare_datasets(a: Any, b: Any, out_dir: str | Path, *, max_frames: int = 4
     da = open_dataset(a, label=label_a, max_episodes=max_episodes)
     db = open_dataset(b, label=label_b, max_episodes=max_episodes)
     if da.label == db.label:
-        da.label, db.label = f"A: {da.label}", f"B: {db.label}"
+        da.label, db.label = distinct_labels(da.label, da.spec, db.spec)
     logger.info("compare: %s (%d rows) vs %s (%d rows)", da.label, da.n_rows, db.label, db.n_rows)
 
     schema = compare_schema(da, db)

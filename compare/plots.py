@@ -42,6 +42,13 @@ def _bins(x: np.ndarray, y: np.ndarray, n: int = 40, log: bool = False) -> np.nd
     return np.linspace(lo, hi, n + 1)
 
 
+def side_caption(side: str, label: str) -> str:
+    """``A: label``, unless the label already names its side (``A: x``, ``x (A)``): never ``A: A: x``."""
+    if label.startswith(f"{side}:") or label.endswith(f"({side})"):
+        return label
+    return f"{side}: {label}"
+
+
 def _overlay_hist(ax: Any, x: np.ndarray, y: np.ndarray, labels: tuple[str, str], log: bool = False,
                   n: int = 40) -> None:
     bins = _bins(x, y, n=n, log=log)
@@ -273,9 +280,9 @@ def contact_sheet(thumbs_a: list[np.ndarray], thumbs_b: list[np.ndarray], labels
     gutter = np.full((h, 12, 3), 255, np.uint8)
     body = np.concatenate([sa, gutter, sb], axis=1)
     header = np.full((22, body.shape[1], 3), 255, np.uint8)
-    cv2.putText(header, f"A: {labels[0]}"[:60], (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (31, 119, 180), 1,
+    cv2.putText(header, side_caption("A", labels[0])[:60], (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (31, 119, 180), 1,
                 cv2.LINE_AA)
-    cv2.putText(header, f"B: {labels[1]}"[:60], (sa.shape[1] + 16, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+    cv2.putText(header, side_caption("B", labels[1])[:60], (sa.shape[1] + 16, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                 (255, 127, 14), 1, cv2.LINE_AA)
     sheet = np.concatenate([header, body], axis=0)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -128,6 +128,11 @@ def write_report(result: dict[str, Any], out_dir: Path, frames_a: Any, frames_b:
     return path
 
 
+def differing(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """``top_distances`` rows whose distributions differ at all (W1 > 0), most different first."""
+    return [r for r in result["top_distances"] if r["w1"] is not None and r["w1"] > 0]
+
+
 def _section_summary(result: dict[str, Any]) -> list[str]:
     """Three lines a reader can stop after: the gap per modality, the most different dims, the schema."""
     gaps = []
@@ -135,8 +140,10 @@ def _section_summary(result: dict[str, Any]) -> list[str]:
         res = result["c2st"][name]
         if res.get("accuracy") is not None:
             gaps.append(f"{name} {res['accuracy']:.2f} ({verdict(res)[0].split(' (')[0]})")
-    top = [f"{r['feature'].split('.')[-1]}/{r['dim']} ({_num(r['w1_norm'], 2)} σ)" for r in result["top_distances"]
+    top = [f"{r['feature'].split('.')[-1]}/{r['dim']} ({_num(r['w1_norm'], 2)} σ)" for r in differing(result)
            if r["feature"] != "action"][:3]
+    if not top and result["top_distances"]:
+        top = ["none (W1 = 0 in every dimension compared)"]
     diffs = result["schema"]["differences"]
     items = [f"<li><b>Domain gap</b> (classifier accuracy, 0.5 = indistinguishable): {_e('; '.join(gaps) or '–')}</li>",
              f"<li><b>Most different dimensions</b>: {_e(', '.join(top) or '–')}</li>",
@@ -246,9 +253,13 @@ def _section_distances(result: dict[str, Any], da: LoadedDataset, db: LoadedData
         rows.append([r["feature"], r["dim"], d["w1"], d["w1_norm"], d.get("mean_a"), d.get("mean_b"), d.get("std_a"),
                      d.get("std_b")])
     if rows:
-        top = result["top_distances"][0]
-        out.append(f"<p>Most different dimension: <b>{_e(top['feature'])} / {_e(top['dim'])}</b> "
-                   f"(W1 = {_num(top['w1'])}, {_num(top['w1_norm'])} σ).</p>")
+        diff = differing(result)
+        if diff:
+            top = diff[0]
+            out.append(f"<p>Most different dimension: <b>{_e(top['feature'])} / {_e(top['dim'])}</b> "
+                       f"(W1 = {_num(top['w1'])}, {_num(top['w1_norm'])} σ).</p>")
+        else:  # identical values: naming a "most different" dimension would point at noise-free ties
+            out.append("<p>No dimension differs: W1 = 0 in every dimension compared.</p>")
         out.append(_table(["feature", "dimension", "W1", "W1 / σ", "mean A", "mean B", "std A", "std B"], rows))
         out.append(_img(plots.distances_figure(result["top_distances"], fig_dir / "distances.png"), out_dir,
                         "distances"))

@@ -39,3 +39,37 @@ def output_features(arms: list[str], height: int, width: int) -> dict[str, dict[
         KEY_JOINTS: {"dtype": "float32", "shape": (8 * len(arms),), "names": joint_names(arms)},
         KEY_ACTION: {"dtype": "float32", "shape": (10 * len(arms),), "names": state_names(arms)},
     }
+
+
+# ── camera geometry in the camera features' ``info`` (meta/info.json) ─────────────────────────────
+# LeRobot carries every key of a feature's ``info`` through lerobot-edit-dataset (split, merge,
+# delete_episodes, remove_feature, reencode_videos all copy or merge the dict; only ``video.*``
+# encoder keys are re-probed), while files of our own under meta/ are dropped. So the geometry a
+# policy needs to rebuild point clouds lives here too; meta/airexo.json stays for provenance.
+# The ``camera.`` prefix keeps our keys apart from LeRobot's ``video.*`` ones.
+INFO_CAMERA_WIDTH = "camera.width"
+INFO_CAMERA_HEIGHT = "camera.height"
+INFO_CAMERA_K = "camera.K"
+INFO_CAMERA_D = "camera.D"
+INFO_CAMERA_FRAME = "camera.frame"
+INFO_T_CAMERA_BASE = "camera.T_camera_base"
+CAMERA_FEATURES = (KEY_RGB, KEY_DEPTH)
+
+
+def camera_feature_info(airexo_meta: dict[str, Any]) -> dict[str, Any]:
+    """The ``info`` entries describing the camera of both image features, from ``meta/airexo.json``'s document.
+
+    ``camera.K`` (3x3), ``camera.D``, ``camera.width`` / ``camera.height`` (pixels the K refers to),
+    ``camera.frame`` (OpenCV axes) and ``camera.T_camera_base`` ({arm: 4x4}, maps arm-base points
+    into the camera frame). Colour and depth are aligned, so both features get the same entries.
+    """
+    cam = airexo_meta["camera"]
+    arms = airexo_meta.get("arms") or {}
+    return {
+        INFO_CAMERA_WIDTH: int(cam["width"]),
+        INFO_CAMERA_HEIGHT: int(cam["height"]),
+        INFO_CAMERA_K: [[float(v) for v in row] for row in cam["K"]],
+        INFO_CAMERA_D: [float(v) for v in cam.get("D", [])],
+        INFO_CAMERA_FRAME: "opencv (x right, y down, z forward), metres",
+        INFO_T_CAMERA_BASE: {arm: [[float(v) for v in row] for row in a["T_camera_base"]] for arm, a in arms.items()},
+    }

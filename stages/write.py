@@ -31,7 +31,16 @@ import numpy as np
 
 from schemas.calibration import Calibration, CameraIntrinsics
 from schemas.episode import FilterVerdict, IngestedEpisode, PoseEpisode, VisualEpisode
-from schemas.features import KEY_ACTION, KEY_DEPTH, KEY_JOINTS, KEY_RGB, KEY_STATE, output_features
+from schemas.features import (
+    CAMERA_FEATURES,
+    KEY_ACTION,
+    KEY_DEPTH,
+    KEY_JOINTS,
+    KEY_RGB,
+    KEY_STATE,
+    camera_feature_info,
+    output_features,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -331,7 +340,11 @@ class LeRobotWriter:
 
     # ── finishing ────────────────────────────────────────────────────
     def finalize(self, airexo_meta: dict[str, Any]) -> WriteSummary:
-        """Flush LeRobot, check every video's length, name every feature, write ``meta/airexo.json``."""
+        """Flush LeRobot, check every video's length, name every feature, store the camera geometry.
+
+        The geometry goes both into the camera features' ``info`` in ``meta/info.json`` (which
+        LeRobot's dataset tools keep) and into ``meta/airexo.json`` (with the provenance).
+        """
         if self._finalized:
             return self.summary
         if not self.summary.episodes:
@@ -340,6 +353,7 @@ class LeRobotWriter:
         self._finalized = True
         check_video_lengths(self.root)
         name_all_features(self.root)
+        store_camera_info(self.root, airexo_meta)
         path = self.root / AIREXO_META_PATH
         path.write_text(json.dumps(airexo_meta, indent=2, sort_keys=False) + "\n")
         return self.summary
@@ -390,6 +404,18 @@ def name_all_features(root: Path) -> None:
             changed = changed or feat["names"] is not None
     if changed:
         path.write_text(json.dumps(info, indent=4) + "\n")
+
+
+def store_camera_info(root: Path, airexo_meta: dict[str, Any]) -> None:
+    """Put the camera intrinsics and each arm's ``T_camera_base`` into the camera features' ``info``."""
+    path = root / "meta" / "info.json"
+    info = json.loads(path.read_text())
+    entries = camera_feature_info(airexo_meta)
+    for key in CAMERA_FEATURES:
+        if key in info["features"]:
+            # update, not replace: LeRobot's own entries (video.*, is_depth_map, depth_unit) stay
+            info["features"][key].setdefault("info", {}).update(entries)
+    path.write_text(json.dumps(info, indent=4) + "\n")
 
 
 def write_dataset(

@@ -108,6 +108,10 @@ def test_round_trip_every_frame(tmp_path: Path, arms: tuple[str, ...], lengths: 
     assert set(meta["arms"]) == set(arms)
     assert np.asarray(meta["camera"]["K"]).shape == (3, 3)
     assert meta["provenance"]["inputs"] == {"a.mcap": "00"}
+    for key in (KEY_RGB, KEY_DEPTH):  # the geometry also where LeRobot's dataset tools keep it
+        feat_info = info["features"][key]["info"]
+        assert feat_info["camera.K"] == meta["camera"]["K"] and feat_info["camera.width"] == meta["camera"]["width"]
+        assert feat_info["camera.T_camera_base"] == {arm: a["T_camera_base"] for arm, a in meta["arms"].items()}
 
 
 def test_slow_encoder_drops_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
