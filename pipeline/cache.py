@@ -4,7 +4,11 @@ An entry is a directory ``<root>/<stage>/<key[:2]>/<key>/`` holding ``value.json
 every ndarray replaced by a reference) and one ``.npy`` per array. Arrays are loaded back as
 read-only memory maps, so a stage reading a cached episode pages in only what it touches and
 workers never ship frames through dask. Entries are written into a temporary directory and
-renamed into place, so a crashed or concurrent writer never leaves a half entry that looks done.
+renamed into place, so a crashed or concurrent writer never leaves a half entry that looks done;
+replacing an entry (a forced recompute) swaps the two directories in one ``renameat2`` exchange on
+Linux, so a reader always finds a complete entry at its path. A temporary directory names its
+writer (``.<key>.tmp-<host>-<pid>-<random>``); :meth:`StageCache.sweep_stale` removes those whose
+writer is dead (a killed run), and nothing else.
 
 An array that was itself loaded from the store and is saved unchanged (an identity stage) is
 hard-linked rather than copied.
@@ -13,13 +17,20 @@ hard-linked rather than copied.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import dataclasses
+import errno
 import hashlib
 import importlib
 import json
 import os
+import re
 import shutil
+import socket
+import sys
 import threading
+import time
 import uuid
 import weakref
 from pathlib import Path
@@ -31,6 +42,75 @@ VALUE_FILE = "value.json"
 SUMMARY_FILE = "summary.json"
 HASHES_FILE = "file_hashes.json"
 _TAG = "__airexo__"
+TEST_HOLD_ENV = "AIREXO_TEST_HOLD"
+"""Tests only: a point name (``ingest``, ``visual``, ... or ``write``) where a run announces itself on
+stderr and sleeps, so a test can kill it there (``tests/test_reliability_kill.py``)."""
+
+_HOST = re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:24] or "host"
+_TEMP_RE = re.compile(r"^\.(?P<name>.+)\.(?:tmp|old)-(?P<host>[A-Za-z0-9]+)-(?P<pid>\d+)-[0-9a-f]{8}$")
+
+
+def hold_for_tests(point: str) -> None:
+    """With ``$AIREXO_TEST_HOLD`` equal to ``point``: say so on stderr and sleep (a test kills us here)."""
+    if os.environ.get(TEST_HOLD_ENV) == point:
+        print(f"{TEST_HOLD_ENV}: holding at {point} (pid {os.getpid()})", file=sys.stderr, flush=True)
+        time.sleep(3600)
+
+
+def temp_name(name: str, kind: str = "tmp") -> str:
+    """A hidden temporary name beside ``name`` that says which process owns it (see ``sweep_stale``)."""
+    return f".{name}.{kind}-{_HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists on this machine (a zombie counts as dead)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's live process
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
+def owner_dead(temp: Path) -> bool:
+    """True for a temporary name of :func:`temp_name` whose writing process, on this host, is gone."""
+    m = _TEMP_RE.match(temp.name)
+    if m is None or m["host"] != _HOST:
+        return False  # not ours to judge: another machine sharing the cache may be writing it
+    pid = int(m["pid"])
+    return pid != os.getpid() and not pid_alive(pid)
+
+
+_RENAME_EXCHANGE = 2
+_libc: Any = None
+
+
+def exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two existing paths (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
+    global _libc
+    if not sys.platform.startswith("linux"):
+        return False
+    if _libc is None:
+        try:
+            _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            _libc.renameat2  # noqa: B018 (glibc >= 2.28)
+        except (OSError, AttributeError):
+            _libc = False
+    if _libc is False:
+        return False
+    at_fdcwd = -100
+    rc = _libc.renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), _RENAME_EXCHANGE)
+    if rc == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.EPERM, errno.ENOTSUP):
+        return False  # this filesystem cannot exchange: fall back
+    raise OSError(err, os.strerror(err), str(b))
 
 
 def digest(obj: Any) -> str:
@@ -87,34 +167,67 @@ class StageCache:
         return (self.entry_dir(stage, key) / VALUE_FILE).is_file()
 
     # ── saving ───────────────────────────────────────────────────────
-    def save(self, stage: str, key: str, value: Any, summary: dict[str, Any] | None = None) -> Path:
-        """Store ``value`` under (stage, key), replacing an older entry with the same key."""
+    def save(self, stage: str, key: str, value: Any, summary: dict[str, Any] | None = None,
+             replace: bool = True) -> Path:
+        """Store ``value`` under (stage, key).
+
+        An existing complete entry is replaced (a forced recompute) when ``replace``, else kept (another
+        process stored the same key meanwhile: same key, same inputs, same result).
+        """
         final = self.entry_dir(stage, key)
         final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = final.parent / f".{key}.tmp-{uuid.uuid4().hex[:8]}"
+        tmp = final.parent / temp_name(key)
         tmp.mkdir()
         try:
             counter = [0]
             tree = self._encode(value, tmp, counter)
-            (tmp / VALUE_FILE).write_text(json.dumps(tree))
             (tmp / SUMMARY_FILE).write_text(json.dumps(summary or {}, default=_json_default))
-            if final.exists():
-                # A forced recompute: move the old entry aside first (rename is atomic, rmtree is not).
-                old = final.parent / f".{key}.old-{uuid.uuid4().hex[:8]}"
-                with contextlib.suppress(FileNotFoundError):
-                    os.replace(final, old)
-                shutil.rmtree(old, ignore_errors=True)
-            try:
-                os.replace(tmp, final)
-            except OSError:
-                if not (final / VALUE_FILE).is_file():
-                    raise
-                # Another process stored this key meanwhile: same key, same inputs, same result.
-                shutil.rmtree(tmp, ignore_errors=True)
+            (tmp / VALUE_FILE).write_text(json.dumps(tree))  # last: the entry is complete once it exists
+            hold_for_tests(stage)
+            self._publish(tmp, final, replace)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         return final
+
+    def _publish(self, tmp: Path, final: Path, replace: bool) -> None:
+        """Rename the finished ``tmp`` to ``final`` so that a reader never sees a missing or half entry."""
+        complete = (final / VALUE_FILE).is_file()
+        if complete and not replace:
+            shutil.rmtree(tmp, ignore_errors=True)
+            return
+        if final.exists() and exchange(tmp, final):
+            shutil.rmtree(tmp, ignore_errors=True)  # tmp now holds the old entry
+            return
+        if final.exists():
+            # No atomic exchange here: move the old entry aside, then rename (readers retry, see load).
+            old = final.parent / temp_name(final.name, "old")
+            with contextlib.suppress(FileNotFoundError):
+                os.replace(final, old)
+            shutil.rmtree(old, ignore_errors=True)
+        try:
+            os.replace(tmp, final)
+        except OSError:
+            if not (final / VALUE_FILE).is_file():
+                raise
+            # Another process stored this key meanwhile: same key, same inputs, same result.
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def sweep_stale(self) -> list[Path]:
+        """Remove temporary entries left by killed runs (their writer, on this host, is dead); return them."""
+        removed: list[Path] = []
+        candidates = [p for p in self.root.glob(".*") if p.name.startswith(f".{HASHES_FILE}.")]
+        with contextlib.suppress(OSError):
+            candidates += list(self.root.glob("*/*/.*"))
+        for path in candidates:
+            if owner_dead(path):
+                if path.is_dir():
+                    shutil.rmtree(path, ignore_errors=True)
+                else:
+                    with contextlib.suppress(FileNotFoundError):
+                        path.unlink()
+                removed.append(path)
+        return removed
 
     def _encode(self, obj: Any, folder: Path, counter: list[int]) -> Any:
         if isinstance(obj, np.ndarray):
@@ -165,16 +278,28 @@ class StageCache:
     def load(self, stage: str, key: str) -> Any:
         """The stored value, arrays as read-only memory maps. KeyError if absent."""
         folder = self.entry_dir(stage, key)
-        try:
-            tree = json.loads((folder / VALUE_FILE).read_text())
-        except FileNotFoundError:
-            raise KeyError(f"{stage}/{key}") from None
-        return self._decode(tree, folder)
+        for attempt in range(5):
+            try:
+                tree = json.loads((folder / VALUE_FILE).read_text())
+            except FileNotFoundError:
+                raise KeyError(f"{stage}/{key}") from None
+            try:
+                return self._decode(tree, folder)
+            except FileNotFoundError:
+                # Another run replaced this entry between our reads (no atomic exchange on this
+                # filesystem): read the new one.
+                if attempt == 4:
+                    raise
+                time.sleep(0.05 * (attempt + 1))
+        raise AssertionError("unreachable")
 
     def summary(self, stage: str, key: str) -> dict[str, Any]:
         """The small summary saved beside the value (empty if none)."""
         path = self.entry_dir(stage, key) / SUMMARY_FILE
-        return json.loads(path.read_text()) if path.is_file() else {}
+        try:
+            return json.loads(path.read_text())
+        except FileNotFoundError:
+            return {}
 
     def _decode(self, tree: Any, folder: Path) -> Any:
         if isinstance(tree, list):
@@ -223,9 +348,14 @@ class StageCache:
         with self._lock:
             memo = _read_json(memo_path)
             memo[str(path)] = {"stamp": stamp, "sha256": sha}
-            tmp = memo_path.with_name(f".{HASHES_FILE}.{uuid.uuid4().hex[:8]}")
-            tmp.write_text(json.dumps(memo, indent=1))
-            os.replace(tmp, memo_path)
+            tmp = memo_path.with_name(temp_name(HASHES_FILE))
+            try:
+                tmp.write_text(json.dumps(memo, indent=1))
+                os.replace(tmp, memo_path)
+            except BaseException:
+                with contextlib.suppress(FileNotFoundError):
+                    tmp.unlink()
+                raise
         return sha
 
 

@@ -1,21 +1,88 @@
-"""Command line: ``python -m pipeline adapt | push | bench``.
+"""Command line: ``airexo-adapt adapt | push | bench`` (the installed console script; ``python -m
+pipeline`` is the same program).
 
-Bad input (``schemas.errors.InputError``) is one line on stderr and exit code 2; ``--debug``
+Bad input (``schemas.errors.InputError``) and errors of the environment (a read-only or full disk,
+a permission denied: :func:`environment_error`) are one line on stderr and exit code 2; ``--debug``
 shows the traceback instead. Anything else is a bug and keeps its traceback (exit code 1).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
+import importlib.metadata
 import logging
+import os
+import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from schemas.errors import InputError
 
+PROG = "airexo-adapt"
+PROJECT = "airexo-adapt"
 EXIT_INPUT_ERROR = 2
 EXIT_INTERRUPTED = 130
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+ENVIRONMENT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG,
+                                errno.ENAMETOOLONG, errno.EMFILE, errno.ENFILE, errno.EIO})
+"""OSErrors that say the machine cannot do what was asked (not that our code is wrong)."""
+_ENVIRONMENT_TEXT = tuple(os.strerror(e) for e in sorted(ENVIRONMENT_ERRNOS))
+
+
+def environment_error(exc: BaseException) -> bool:
+    """Whether ``exc`` is a filesystem/OS condition (disk full, read-only, permission), not a bug.
+
+    Libraries that wrap the OS error without its errno (pyarrow, ffmpeg) are recognised by the
+    standard message text.
+    """
+    if not isinstance(exc, OSError):
+        return False
+    if exc.errno in ENVIRONMENT_ERRNOS:
+        return True
+    text = str(exc)
+    return exc.errno is None and any(t in text for t in _ENVIRONMENT_TEXT)
+
+
+def environment_message(exc: OSError) -> str:
+    """One line for an environment error: the path and the OS's reason."""
+    reason = exc.strerror or str(exc).splitlines()[0]
+    where = exc.filename
+    return f"{where}: {reason}" if where else reason
+
+
+def project_version() -> str:
+    """Package version, plus the git commit when running from a checkout (read-only git call)."""
+    try:
+        version = importlib.metadata.version(PROJECT)
+    except importlib.metadata.PackageNotFoundError:
+        version = "unknown"
+    repo = Path(__file__).resolve().parents[1]
+    if (repo / ".git").exists():
+        with contextlib.suppress(OSError, subprocess.SubprocessError):
+            commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                    text=True, timeout=5, check=True).stdout.strip()
+            dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                                   capture_output=True, text=True, timeout=5).stdout.strip()
+            if commit:
+                version += f"+g{commit}" + (".dirty" if dirty else "")
+    return version
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: computed only when asked (it may call git)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest=dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        print(f"{PROG} {project_version()}")
+        parser.exit(0)
 
 
 def _stage_list(values: Sequence[str] | None) -> tuple[str, ...]:
@@ -28,13 +95,18 @@ def _stage_list(values: Sequence[str] | None) -> tuple[str, ...]:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m pipeline",
-        description="Turn AirExo-2 exoskeleton recordings (MCAP) into a LeRobot v3 dataset.",
+        prog=PROG,
+        description="Turn AirExo-2 exoskeleton recordings (MCAP) into a LeRobot v3 dataset. "
+                    "(`python -m pipeline` is the same command.)",
     )
+    parser.add_argument("--version", action=_VersionAction, help="print the version and exit")
     sub = parser.add_subparsers(dest="command", required=True, metavar="{adapt,push,bench}")
 
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--debug", action="store_true", help="full tracebacks and debug logging")
+    common.add_argument("--debug", action="store_true",
+                        help="tracebacks for input errors too, and debug logging")
+    common.add_argument("--log-level", type=str.upper, choices=LOG_LEVELS, default=None, metavar="LEVEL",
+                        help="logging level: debug, info, warning (default) or error; --debug implies debug")
 
     a = sub.add_parser("adapt", parents=[common], help="convert a dataset folder into a LeRobot dataset",
                        description="Convert DATASET (dataset.yaml, calibration.yaml, recordings/*.mcap) into "
@@ -56,7 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--salvage", action="store_true", help="convert what precedes damage in truncated/corrupt files")
     a.add_argument("--repo-id", metavar="ID", help="the dataset's repo id (default: local/<OUT name>)")
     a.add_argument("--cache-dir", type=Path, metavar="DIR",
-                   help="stage cache (default: .airexo-cache next to OUT)")
+                   help="stage cache (default: .airexo-cache next to OUT, so never inside DATASET; a cache "
+                        "inside DATASET is refused)")
     a.add_argument("--no-cache", action="store_true", help="keep stage outputs only for this run")
     a.add_argument("--visual", choices=("passthrough", "adapt"), default="adapt",
                    help="visual stage: adapt (default; stages.visual: human and exoskeleton removed, robot "
@@ -122,18 +195,30 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _one_line(text: str) -> str:
+    """Messages are one line, whatever a library put in them."""
+    return " ".join(text.split())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code."""
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    level = "DEBUG" if args.debug else (args.log_level or "WARNING")
+    logging.basicConfig(level=getattr(logging, level), format="%(levelname)s %(name)s: %(message)s")
+    if args.debug or args.log_level:  # asked for: also when a library (or a test harness) configured logging
+        logging.getLogger().setLevel(getattr(logging, level))
     handler = {"adapt": _adapt, "push": _push, "bench": _bench}[args.command]
     try:
         return handler(args)
     except InputError as exc:
         if args.debug:
             raise
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {_one_line(str(exc))}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
+    except OSError as exc:
+        if args.debug or not environment_error(exc):
+            raise
+        print(f"error: {_one_line(environment_message(exc))}", file=sys.stderr)
         return EXIT_INPUT_ERROR
     except KeyboardInterrupt:
         if args.debug:

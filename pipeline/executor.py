@@ -7,18 +7,24 @@ or processes (for debugging and tests).
 
 Distributed runs need the workers to see the same paths as this process (the input dataset and
 the stage cache): with ``--scheduler`` on other machines, put both on a shared filesystem.
+
+A task that fails on bad input (``InputError``) or on the environment (disk full, read-only,
+permission) is reported once, as the CLI's one line: the worker's own "Compute Failed" log record
+with its traceback dump is dropped (:class:`QuietInputErrors`). Any other failure keeps that record.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 import dask
 from dask.callbacks import Callback
 from dask.delayed import Delayed
+from distributed.diagnostics.plugin import WorkerPlugin
 
 from pipeline.dag import StageResult
 
@@ -31,6 +37,31 @@ def available_cores() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
         return max(1, os.cpu_count() or 1)
+
+
+_QUIET_TEXT = ("InputError(", "No space left on device", "Read-only file system", "Permission denied",
+               "Disk quota exceeded", "Operation not permitted", "File too large")
+
+
+def quiet_failed_task(record: logging.LogRecord) -> bool:
+    """Logging filter for ``distributed.worker``: False (drop) for the "Compute Failed" record of a task
+    that raised an InputError or an environment OSError; the CLI reports those in one line."""
+    if not str(record.msg).startswith("Compute Failed"):
+        return True
+    args = record.args if isinstance(record.args, tuple) else ()
+    exception_text = str(args[3]) if len(args) > 3 else ""
+    return not any(t in exception_text for t in _QUIET_TEXT)
+
+
+class QuietInputErrors(WorkerPlugin):
+    """Installs :func:`quiet_failed_task` in every worker (also ones started later)."""
+
+    name = "airexo-quiet-input-errors"
+
+    def setup(self, worker: Any) -> None:
+        logger = logging.getLogger("distributed.worker")
+        if quiet_failed_task not in logger.filters:
+            logger.addFilter(quiet_failed_task)
 
 
 class Executor(Protocol):
@@ -94,12 +125,17 @@ class DistributedExecutor:
                 logging.getLogger(name).setLevel(logging.WARNING)
             # One thread per process: stages are numpy/torch/Open3D heavy and hold the GIL in parts;
             # processes give real parallelism, and nannies pin BLAS/OpenMP to one thread each.
-            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                        dashboard_address=None, silence_logs=logging.WARNING)
+            with warnings.catch_warnings():
+                # Without a dashboard the scheduler still serves its HTTP endpoints; when another cluster
+                # holds the default port it moves to a free one and warns: nothing for the user to do.
+                warnings.filterwarnings("ignore", message="Port .* is already in use", category=UserWarning)
+                self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                            dashboard_address=None, silence_logs=logging.WARNING)
             self.client = Client(self.cluster)
             self.description = f"LocalCluster, {n} worker process{'es' if n != 1 else ''}"
             # The scheduler lives in this process and logs every client request at INFO.
             logging.getLogger("distributed").setLevel(logging.WARNING)
+        self.client.register_plugin(QuietInputErrors())
 
     def run(self, groups: Sequence[Sequence[Delayed]], on_result: OnResult) -> None:
         from distributed import as_completed

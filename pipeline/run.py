@@ -8,17 +8,24 @@ the run report and rename the dataset into place.
 Atomicity: everything is written into a staging directory next to OUT (same filesystem, so the
 final rename is atomic); on any failure the staging directory is removed and OUT is untouched.
 With ``overwrite`` an existing OUT is swapped out only after the new dataset is complete.
+
+Reliability (issue 16): the input folder is never written (an OUT or cache inside it is refused);
+everything that dataset.yaml and calibration.yaml can tell together is checked before any work; a
+run holds ``.<OUT name>.lock`` beside OUT (``fcntl.flock``: the kernel drops it when the process
+dies, so a killed run never leaves it stuck) and a second run into the same OUT is refused at
+once; holding it, a run removes the staging folders (``.<OUT name>.partial-*``) and cache
+temporaries that killed runs left behind.
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
-import importlib.metadata
+import fcntl
 import json
 import os
+import re
 import shutil
-import subprocess
 import sys
 import time
 import uuid
@@ -29,7 +36,8 @@ from typing import IO, Any
 
 import numpy as np
 
-from pipeline.cache import StageCache, _json_default
+from pipeline.cache import StageCache, _json_default, hold_for_tests, pid_alive
+from pipeline.cli import project_version
 from pipeline.dag import (
     SCAN,
     EpisodeGraph,
@@ -49,7 +57,8 @@ from schemas.errors import InputError
 from stages.write import MIN_EPISODE_FRAMES, LeRobotWriter, airexo_metadata, episode_to_write
 
 DEFAULT_CACHE_NAME = ".airexo-cache"
-PROJECT = "airexo-adapt"
+OWNER_FILE = "owner.json"
+"""In a staging folder: the pid (and its start time) of the run writing it."""
 
 
 @dataclass
@@ -77,7 +86,7 @@ class AdaptOptions:
 
 def check_output(out: Path, dataset: Path, overwrite: bool) -> None:
     """Refuse an OUT that exists (without ``overwrite``), that is not ours to replace, or that holds the inputs."""
-    if out == dataset or dataset.is_relative_to(out):
+    if out == dataset or dataset.is_relative_to(out) or dataset.resolve().is_relative_to(out.resolve()):
         raise InputError("the output would replace or contain the input dataset", file=out)
     if not out.exists() and not out.is_symlink():
         return
@@ -89,6 +98,22 @@ def check_output(out: Path, dataset: Path, overwrite: bool) -> None:
         raise InputError("output exists and is not a LeRobot dataset; refusing to replace it", file=out)
 
 
+def check_not_inside_inputs(path: Path, what: str, dataset: Path, files: Sequence[Path]) -> None:
+    """Refuse ``path`` (OUT or the cache) inside the dataset folder, its recordings folder, or an input file.
+
+    Compared both as given and with symlinks resolved, so a link cannot smuggle a write into the inputs
+    (a ``recordings/`` that links to another disk is an input folder too).
+    """
+    inside = {dataset, dataset.resolve(), (dataset / "recordings").resolve()}
+    for f in files:
+        inside |= {f, f.resolve()}
+    for p in (path, path.resolve()):
+        for root in inside:
+            if p == root or p.is_relative_to(root):
+                raise InputError(f"{what} lies inside the input dataset ({root}); inputs are never written, "
+                                 f"choose a folder outside {dataset}", file=path)
+
+
 def input_files(paths: DatasetPaths, calibration_yaml: Path) -> list[Path]:
     """Every file the conversion reads: the two YAMLs, the recordings, the reference if any."""
     files = [paths.dataset_yaml, calibration_yaml, *paths.recordings()]
@@ -97,32 +122,218 @@ def input_files(paths: DatasetPaths, calibration_yaml: Path) -> list[Path]:
     return files
 
 
-def project_version() -> str:
-    """Package version, plus the git commit when running from a checkout (read-only git call)."""
+def check_config_together(config: DatasetConfig, calibration: Any, dataset_yaml: Path, calibration_yaml: Path) -> None:
+    """Everything dataset.yaml and calibration.yaml can tell together, before any work; names the file.
+
+    Every arm of dataset.yaml has a calibration; both URDFs exist with all their meshes; every arm's
+    joints are movable joints of both URDFs and its ``tcp_link`` a link of the robot's.
+    """
+    from kinematics.descriptions import resolve_urdf
+    from kinematics.urdf import load_urdf
+    from schemas.validate import nearest
+
+    for arm in config.arm_names:
+        if arm not in calibration.arms:
+            raise InputError(f"no calibration for arm {arm!r}, which {dataset_yaml.name} lists under robot.arms",
+                             file=calibration_yaml, key=f"arms.{arm}")
+    models = {}
+    for section, spec in (("robot", config.robot_urdf), ("exoskeleton", config.exoskeleton_urdf)):
+        try:
+            path = resolve_urdf(spec)  # also: every mesh file exists (error names link and path)
+        except InputError as exc:
+            raise InputError(str(exc), file=dataset_yaml, key=f"{section}.urdf") from None
+        models[section] = (path, load_urdf(path))
+    for arm, arm_spec in config.arms.items():
+        for section, (path, model) in models.items():
+            for k, joint in enumerate(arm_spec.joints):
+                j = model.joints.get(joint)
+                if j is None or not j.movable:
+                    hint = nearest(joint, [n for n, jj in model.joints.items() if jj.movable])
+                    raise InputError(f"{section} URDF {path} has no movable joint {joint!r}"
+                                     + (f"; did you mean {hint!r}?" if hint else ""), file=dataset_yaml,
+                                     key=f"robot.arms.{arm}.joints[{k}]")
+        path, model = models["robot"]
+        if arm_spec.tcp_link not in model.links:
+            hint = nearest(arm_spec.tcp_link, model.links)
+            raise InputError(f"robot URDF {path} has no link {arm_spec.tcp_link!r}"
+                             + (f"; did you mean {hint!r}?" if hint else ""), file=dataset_yaml,
+                             key=f"robot.arms.{arm}.tcp_link")
+
+
+# ── one run per OUT: the lock, and what killed runs left behind ─────
+
+def _process_start(pid: int) -> str | None:
+    """The start time of ``pid`` (Linux ``/proc``), to tell a live owner from a reused pid."""
     try:
-        version = importlib.metadata.version(PROJECT)
-    except importlib.metadata.PackageNotFoundError:
-        version = "unknown"
-    repo = Path(__file__).resolve().parents[1]
-    if (repo / ".git").exists():
-        with contextlib.suppress(OSError, subprocess.SubprocessError):
-            commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                    text=True, timeout=5, check=True).stdout.strip()
-            dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
-                                   capture_output=True, text=True, timeout=5).stdout.strip()
-            if commit:
-                version += f"+g{commit}" + (".dirty" if dirty else "")
-    return version
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return None
+
+
+def _owner_record() -> dict[str, Any]:
+    import socket
+
+    return {"pid": os.getpid(), "start": _process_start(os.getpid()), "host": socket.gethostname()}
+
+
+def _owner_alive(record: dict[str, Any]) -> bool:
+    import socket
+
+    if record.get("host") != socket.gethostname():
+        return True  # cannot tell from here
+    pid = int(record.get("pid", -1))
+    if pid <= 0 or not pid_alive(pid):
+        return False
+    start = _process_start(pid)
+    return start is None or record.get("start") in (None, start)
+
+
+class OutputLock:
+    """``.<OUT name>.lock`` beside OUT, held with ``fcntl.flock`` for the whole run.
+
+    ``flock`` is released by the kernel when its holder dies (``kill -9`` included), so the lock never
+    stays stuck; the file itself is removed on release. A second run finds it held and is refused
+    at once, naming the holder's pid.
+    """
+
+    def __init__(self, out: Path) -> None:
+        self.path = out.parent / f".{out.name}.lock"
+        self.fd: int | None = None
+
+    def acquire(self) -> None:
+        """Take the lock, or raise InputError if another live run holds it."""
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 200, 0).decode(errors="replace").strip()
+                os.close(fd)
+                pid = json.loads(holder).get("pid", "?") if holder.startswith("{") else "?"
+                raise InputError(f"another run (pid {pid}) is writing this output; wait for it to finish or "
+                                 f"choose another OUT", file=self.path.parent / self.path.name[1:-5]) from None
+            # The holder before us may have removed the file after we opened it: lock the file that is there.
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(_owner_record()).encode(), 0)
+        self.fd = fd
+
+    def release(self) -> None:
+        """Remove the lock file (while still holding it), then unlock."""
+        if self.fd is None:
+            return
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.path)
+        os.close(self.fd)
+        self.fd = None
+
+    def __enter__(self) -> OutputLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+def staging_pattern(out: Path) -> re.Pattern[str]:
+    """Names of OUT's staging folders (``.<name>.partial-<8 hex>``)."""
+    return re.compile(rf"^\.{re.escape(out.name)}\.partial-[0-9a-f]{{8}}$")
+
+
+def remove_stale_staging(out: Path) -> list[Path]:
+    """Remove the staging folders of OUT whose run is dead. Call with OUT's lock held.
+
+    Holding the lock already proves their owners gone (a run creates its staging folder only while
+    holding it); the owner file is checked too, so a folder of a live run is never touched.
+    """
+    pattern = staging_pattern(out)
+    removed = []
+    for p in out.parent.iterdir():
+        if not pattern.match(p.name) or not p.is_dir() or p.is_symlink():
+            continue
+        try:
+            record = json.loads((p / OWNER_FILE).read_text())
+        except (OSError, ValueError):
+            record = {}
+        if record and _owner_alive(record) and int(record.get("pid", -1)) != os.getpid():
+            continue
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p)
+    return removed
+
+
+def _environment(exc: OSError, what: str, path: Path) -> InputError:
+    """An OSError of the filesystem (read-only, full, permission) as a one-line InputError."""
+    reason = exc.strerror or str(exc)
+    if isinstance(exc, (FileExistsError, NotADirectoryError)):
+        reason = "a file is in the way (not a folder)"
+    return InputError(f"cannot {what}: {reason}", file=exc.filename or path)
+
+
+_ANNOTATION_TYPES: dict[str, tuple[type, ...]] = {
+    "bool": (bool,), "int": (int,), "float": (int, float), "str": (str,), "tuple": (list, tuple),
+    "list": (list, tuple), "dict": (dict,), "Mapping": (dict,),
+}
+_TYPE_WORDS = {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "a list",
+               tuple: "a list", dict: "a mapping"}
+
+
+def check_option_types(cls: type, data: Any, *, file: Path | None, prefix: str) -> None:
+    """Check a YAML/CLI mapping against an options dataclass: known keys (nearest one named), and each
+    value of the type its field is annotated with (nested option dataclasses recursively).
+
+    Fields whose annotation names no plain type (``Literal``, ``Any``, a class) are left to the class.
+    """
+    import dataclasses
+    import typing
+
+    from schemas.validate import check_keys, describe
+
+    if not isinstance(data, dict):
+        raise InputError(f"expected a mapping, got {describe(data)}", file=file, key=prefix.rstrip(".") or None)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    check_keys(data, fields, file=file, prefix=prefix)
+    try:
+        hints = typing.get_type_hints(cls)
+    except Exception:  # an annotation that does not resolve: check the keys only, below by name
+        hints = {}
+    for name, value in data.items():
+        key = f"{prefix}{name}"
+        hint = hints.get(name)
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+            check_option_types(hint, value, file=file, prefix=f"{key}.")
+            continue
+        words = set(re.findall(r"[A-Za-z_]+", str(fields[name].type)))
+        if words & {"Literal", "Any", "Callable"}:
+            continue
+        allowed = tuple(t for w in words for t in _ANNOTATION_TYPES.get(w, ()))
+        if not allowed:
+            continue
+        if value is None and "None" in words:
+            continue
+        bad = not isinstance(value, allowed) or (isinstance(value, bool) and bool not in allowed)
+        if bad:
+            wanted = " or ".join(sorted({_TYPE_WORDS[t] for t in allowed if t is not int or float not in allowed}))
+            # YAML reads unquoted on/off/yes/no as booleans: say how to write the string
+            hint = " (quote it, e.g. 'on')" if isinstance(value, bool) and str in allowed else ""
+            raise InputError(f"expected {wanted}, got {describe(value)}{hint}", file=file, key=key)
 
 
 def visual_config(config: DatasetConfig, overrides: Sequence[str], root: Path | None = None) -> dict[str, Any]:
     """The visual adaptor's options: dataset.yaml's ``visual:`` mapping, then ``KEY=VALUE`` overrides.
 
     Dotted keys reach nested options (``masks.exo_dilate_px=4``); values parse as YAML scalars
-    (``refine=mask-only``, ``depth.denoise=true``). Checked here, so a typo fails before any work.
-    Weight paths (``controlnet.base_model``, ``controlnet.controlnet``) in dataset.yaml are relative to
-    its folder ``root``, those given on the command line to the working directory; with
-    ``refine: controlnet`` both must exist.
+    (``refine=mask-only``, ``depth.denoise=true``). Checked here (keys, with the nearest known one, and
+    value types), so a typo fails before any work. Weight paths (``controlnet.base_model``,
+    ``controlnet.controlnet``) in dataset.yaml are relative to its folder ``root``, those given on the
+    command line to the working directory; with ``refine: controlnet`` both must exist.
     """
     import yaml
 
@@ -130,7 +341,10 @@ def visual_config(config: DatasetConfig, overrides: Sequence[str], root: Path | 
     from stages.visual import VisualConfig
 
     weight_keys = ControlNetConfig.WEIGHT_KEYS
-    merged: dict[str, Any] = copy.deepcopy(dict(config.extra.get("visual") or {}))
+    dataset_yaml = root / "dataset.yaml" if root is not None else None
+    section = config.extra.get("visual") or {}
+    check_option_types(VisualConfig, section, file=dataset_yaml, prefix="visual.")
+    merged: dict[str, Any] = copy.deepcopy(dict(section))
     cn = merged.get("controlnet")
     if isinstance(cn, dict) and root is not None:
         for k in weight_keys:
@@ -142,6 +356,10 @@ def visual_config(config: DatasetConfig, overrides: Sequence[str], root: Path | 
             raise InputError(f"expected KEY=VALUE, got {item!r}", key="--visual-set")
         value = yaml.safe_load(raw)
         *parents, leaf = key.split(".")
+        one: dict[str, Any] = {leaf: value}
+        for part in reversed(parents):
+            one = {part: one}
+        check_option_types(VisualConfig, one, file=None, prefix="--visual-set ")
         if parents == ["controlnet"] and leaf in weight_keys and value:
             value = str(Path(str(value)).expanduser().absolute())
         node = merged
@@ -243,6 +461,7 @@ class EpisodeSink:
                              f"{self.writer.width}x{self.writer.height}", file=ingested.source_file)
         assert self.writer is not None
         written = self.writer.add_episode(ep)
+        hold_for_tests("write")
         rec.kept, rec.frames_out, rec.dataset_episode = True, written.frames, written.episode_index
         self.report.depth_px_beyond_range += written.depth_px_beyond_range
         timing = self.report.stage("write")
@@ -327,27 +546,66 @@ def adapt(dataset: str | Path, out: str | Path, options: AdaptOptions | None = N
     if not dataset.is_dir():
         raise InputError("dataset folder not found", file=dataset)
     check_output(out, dataset, opts.overwrite)
+    # Everything below up to the lock only reads: a bad input fails here, before any work or write.
     paths = DatasetPaths(dataset)
     config = load_dataset_config(paths.dataset_yaml)
     calibration_yaml = Path(opts.calibration).absolute() if opts.calibration else paths.calibration_yaml
     calibration = load_calibration(calibration_yaml)
     files = input_files(paths, calibration_yaml)
     recordings = paths.recordings()
+    check_not_inside_inputs(out, "the output", dataset, files)
+    cache_dir: Path | None = None
+    if opts.use_cache:
+        cache_dir = Path(opts.cache_dir).absolute() if opts.cache_dir else out.parent / DEFAULT_CACHE_NAME
+        check_not_inside_inputs(cache_dir, "the stage cache", dataset, files)
+        if cache_dir == out or cache_dir.is_relative_to(out):
+            raise InputError("the stage cache lies inside the output; choose another --cache-dir", file=cache_dir)
+    check_config_together(config, calibration, paths.dataset_yaml, calibration_yaml)
+    visual_options = visual_config(config, opts.visual_options, dataset)
     spec = spec or default_pipeline(opts.visual)
     forced = resolve_forced(spec, opts.stages, opts.from_stage)
     repo_id = opts.repo_id or f"local/{out.name}"
 
-    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        lock = OutputLock(out)
+        lock.acquire()
+    except OSError as exc:
+        raise _environment(exc, "create the output", out.parent) from None
+    try:
+        return _adapt_locked(dataset, out, opts, spec, log, executor, t_start=t_start, paths=paths, config=config,
+                             calibration=calibration, files=files, recordings=recordings, cache_dir=cache_dir,
+                             visual_options=visual_options, forced=forced, repo_id=repo_id)
+    finally:
+        lock.release()
+
+
+def _adapt_locked(dataset: Path, out: Path, opts: AdaptOptions, spec: PipelineSpec, log: IO[str] | None,
+                  executor: Executor | None, *, t_start: float, paths: DatasetPaths, config: DatasetConfig,
+                  calibration: Any, files: list[Path], recordings: list[Path], cache_dir: Path | None,
+                  visual_options: dict[str, Any], forced: set[str], repo_id: str) -> RunReport:
+    """The run proper, with OUT's lock held (see :func:`adapt`)."""
+    check_output(out, dataset, opts.overwrite)  # again: another run may have finished OUT while we checked
+    remove_stale_staging(out)
     staging = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
-    staging.mkdir()
+    try:
+        staging.mkdir()
+        (staging / OWNER_FILE).write_text(json.dumps(_owner_record()))
+    except OSError as exc:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise _environment(exc, "create the output", out.parent) from None
     sink: EpisodeSink | None = None
     try:
-        cache_dir = (opts.cache_dir or out.parent / DEFAULT_CACHE_NAME) if opts.use_cache else staging / "cache"
-        cache = StageCache(cache_dir)
+        cache_dir = cache_dir if cache_dir is not None else staging / "cache"
+        try:
+            cache = StageCache(cache_dir)
+        except OSError as exc:
+            raise _environment(exc, "create the stage cache", cache_dir) from None
+        cache.sweep_stale()
         hashes = {f: cache.file_sha256(f) for f in files}
         ctx = RunContext(dataset_root=dataset, config=config, calibration=calibration, salvage=opts.salvage,
                          options={"visual": opts.visual,
-                                  "visual_config": visual_config(config, opts.visual_options, dataset),
+                                  "visual_config": visual_options,
                                   "reference_sha256": hashes.get(paths.reference_mcap) if paths.reference_mcap
                                   else None})
         report = RunReport(output=str(out), repo_id=repo_id, cache_dir=str(cache_dir) if opts.use_cache else None)

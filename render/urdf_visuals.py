@@ -117,8 +117,11 @@ def _material_color(elem: ET.Element, *, file: Path, key: str) -> np.ndarray | N
 # Mesh files
 
 
-def resolve_mesh_path(filename: str, urdf_path: Path) -> Path:
+def resolve_mesh_path(filename: str, urdf_path: Path, link: str | None = None) -> Path:
     """Find a mesh named in a URDF: relative to the URDF, ``file://``, or ``package://pkg/rel``.
+
+    A mesh that is not found is an InputError naming the URDF, ``link`` (when given) and the path
+    looked at: a part must never be left out of the render silently.
 
     ``package://`` is resolved best-effort without ROS: ``rel`` next to the URDF, then ``pkg/rel`` in
     the URDF's folder or any folder above it, then in ``$ROS_PACKAGE_PATH`` entries.
@@ -143,8 +146,9 @@ def resolve_mesh_path(filename: str, urdf_path: Path) -> Path:
     for c in candidates:
         if c.is_file():
             return c
-    raise InputError(f"mesh {filename!r} not found (looked at {', '.join(str(c) for c in candidates[:4])})",
-                     file=urdf_path)
+    of_link = f" of link {link!r}" if link else ""
+    raise InputError(f"mesh file {filename!r}{of_link} not found (looked at "
+                     f"{', '.join(str(c) for c in candidates[:4])})", file=urdf_path)
 
 
 def _file_sha256(path: Path) -> str:
@@ -352,7 +356,7 @@ def _load_visual(vis: ET.Element, link_name: str, named_colors: dict[str, np.nda
         filename = mesh.get("filename")
         if not filename:
             raise InputError("mesh without a filename", file=urdf_path, key=key)
-        mesh_path = resolve_mesh_path(filename, urdf_path)
+        mesh_path = resolve_mesh_path(filename, urdf_path, link=link_name)
         v, t, face_colors = load_mesh(mesh_path, max_triangles, cache_dir)
         scale = _floats(mesh.get("scale"), 3, (1.0, 1.0, 1.0), file=urdf_path, key=f"{key}.mesh.scale")
         source = str(mesh_path)

@@ -14,6 +14,7 @@ import numpy as np
 import yaml
 
 from schemas.errors import InputError
+from schemas.validate import check_keys, describe, mapping, nearest, number, numbers
 
 ARM_NAMES: tuple[str, ...] = ("left", "right")
 """Arms in output order: left first."""
@@ -130,45 +131,88 @@ def check_rigid(T: np.ndarray, *, file: str | Path | None, key: str) -> None:
 
 
 def _matrix(value: Any, shape: tuple[int, ...], *, file: Path, key: str) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"expected numbers of shape {shape}: {exc}", file=file, key=key) from None
-    if arr.shape != shape:
-        raise InputError(f"expected shape {shape}, got {arr.shape}", file=file, key=key)
-    if not np.all(np.isfinite(arr)):
-        raise InputError("contains NaN or infinite values", file=file, key=key)
-    return arr
+    return numbers(value, shape, file=file, key=key)
 
 
 def _require(mapping: Any, name: str, *, file: Path, key: str) -> Any:
-    if not isinstance(mapping, dict) or name not in mapping:
+    if not isinstance(mapping, dict):
+        raise InputError(f"expected a mapping, got {describe(mapping)}", file=file, key=key or None)
+    if name not in mapping:
         raise InputError("missing required key", file=file, key=f"{key}.{name}" if key else name)
     return mapping[name]
 
 
+TOP_KEYS = ("camera", "arms")
+CAMERA_KEYS = ("width", "height", "K", "D")
+ARM_KEYS = ("T_camera_base", "encoder_zero_rad", "joint_sign", "gripper")
+GRIPPER_KEYS = ("encoder_closed_rad", "encoder_open_rad", "width_closed_m", "width_open_m")
+DISTORTION_LENGTHS = (4, 5, 8, 12, 14)
+"""OpenCV's distortion vector lengths (plumb_bob is 5)."""
+
+
+def _camera(cam: Any, *, file: Path) -> CameraIntrinsics:
+    cam = mapping(cam, file=file, key="camera")
+    check_keys(cam, CAMERA_KEYS, file=file, prefix="camera.")
+    width = int(number(_require(cam, "width", file=file, key="camera"), file=file, key="camera.width",
+                       integer=True, minimum=1, maximum=100_000))
+    height = int(number(_require(cam, "height", file=file, key="camera"), file=file, key="camera.height",
+                        integer=True, minimum=1, maximum=100_000))
+    K = _matrix(_require(cam, "K", file=file, key="camera"), (3, 3), file=file, key="camera.K")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(f"focal lengths must be positive, got fx={K[0, 0]:g}, fy={K[1, 1]:g}", file=file,
+                         key="camera.K")
+    if np.abs(K[2] - np.array([0.0, 0.0, 1.0])).max() > 1e-9 or K[1, 0] != 0.0:
+        raise InputError(f"expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}", file=file,
+                         key="camera.K")
+    if not (0.0 < K[0, 2] < width and 0.0 < K[1, 2] < height):
+        raise InputError(f"principal point ({K[0, 2]:g}, {K[1, 2]:g}) lies outside the {width}x{height} image",
+                         file=file, key="camera.K")
+    D = np.zeros(5)
+    if cam.get("D") is not None:
+        raw = cam["D"]
+        n = len(raw) if isinstance(raw, (list, tuple)) else 0
+        if n not in DISTORTION_LENGTHS:
+            raise InputError(f"expected a list of {', '.join(map(str, DISTORTION_LENGTHS))} numbers, got "
+                             f"{describe(raw)}", file=file, key="camera.D")
+        D = numbers(raw, (n,), file=file, key="camera.D")
+    return CameraIntrinsics(width=width, height=height, K=K, D=D)
+
+
+def _gripper(g: Any, *, file: Path, key: str) -> GripperMapping:
+    g = mapping(g, file=file, key=key)
+    check_keys(g, GRIPPER_KEYS, file=file, prefix=f"{key}.")
+    closed = number(_require(g, "encoder_closed_rad", file=file, key=key), file=file,
+                    key=f"{key}.encoder_closed_rad")
+    opened = number(_require(g, "encoder_open_rad", file=file, key=key), file=file, key=f"{key}.encoder_open_rad")
+    if closed == opened:
+        raise InputError("encoder_closed_rad equals encoder_open_rad", file=file, key=key)
+    width_closed = number(g.get("width_closed_m", 0.0), file=file, key=f"{key}.width_closed_m", minimum=0.0,
+                          maximum=1.0)
+    width_open = number(g.get("width_open_m", 0.1), file=file, key=f"{key}.width_open_m", minimum=0.0, maximum=1.0)
+    return GripperMapping(encoder_closed_rad=closed, encoder_open_rad=opened, width_closed_m=width_closed,
+                          width_open_m=width_open)
+
+
 def parse_calibration(data: Any, *, file: Path, n_joints: int = 7) -> Calibration:
-    """Validate a parsed ``calibration.yaml`` mapping; every problem names the file and key."""
+    """Validate a parsed ``calibration.yaml`` mapping; every problem names the file, the key path and what
+    was expected (types and ranges; unknown keys with the nearest known one)."""
     if not isinstance(data, dict):
-        raise InputError("top level must be a mapping", file=file)
-    camera = None
-    if "camera" in data and data["camera"] is not None:
-        cam = data["camera"]
-        width = int(_require(cam, "width", file=file, key="camera"))
-        height = int(_require(cam, "height", file=file, key="camera"))
-        K = _matrix(_require(cam, "K", file=file, key="camera"), (3, 3), file=file, key="camera.K")
-        D = np.zeros(5)
-        if cam.get("D") is not None:
-            D = np.asarray(cam["D"], dtype=np.float64).reshape(-1)
-        camera = CameraIntrinsics(width=width, height=height, K=K, D=D)
+        raise InputError(f"top level must be a mapping, got {describe(data)}", file=file)
+    check_keys(data, TOP_KEYS, file=file, allow_extensions=True)
+    camera = _camera(data["camera"], file=file) if data.get("camera") is not None else None
     arms_raw = _require(data, "arms", file=file, key="")
     if not isinstance(arms_raw, dict) or not arms_raw:
-        raise InputError("must map arm names (left/right) to their calibration", file=file, key="arms")
+        raise InputError(f"must map arm names (left/right) to their calibration, got {describe(arms_raw)}",
+                         file=file, key="arms")
     arms: dict[str, ArmCalibration] = {}
     for name, arm in arms_raw.items():
         if name not in ARM_NAMES:
-            raise InputError(f"unknown arm {name!r}; expected one of {ARM_NAMES}", file=file, key=f"arms.{name}")
+            hint = nearest(str(name), ARM_NAMES)
+            raise InputError(f"unknown arm {name!r}; expected one of {ARM_NAMES}"
+                             + (f" (did you mean {hint!r}?)" if hint else ""), file=file, key=f"arms.{name}")
         base = f"arms.{name}"
+        arm = mapping(arm, file=file, key=base)
+        check_keys(arm, ARM_KEYS, file=file, prefix=f"{base}.")
         T = _matrix(_require(arm, "T_camera_base", file=file, key=base), (4, 4), file=file, key=f"{base}.T_camera_base")
         check_rigid(T, file=file, key=f"{base}.T_camera_base")
         zero = _matrix(_require(arm, "encoder_zero_rad", file=file, key=base), (n_joints,), file=file,
@@ -177,17 +221,7 @@ def parse_calibration(data: Any, *, file: Path, n_joints: int = 7) -> Calibratio
                        key=f"{base}.joint_sign")
         if not np.all(np.isin(sign, (-1.0, 1.0))):
             raise InputError(f"entries must be +1 or -1, got {sign.tolist()}", file=file, key=f"{base}.joint_sign")
-        g = _require(arm, "gripper", file=file, key=base)
-        closed = float(_require(g, "encoder_closed_rad", file=file, key=f"{base}.gripper"))
-        opened = float(_require(g, "encoder_open_rad", file=file, key=f"{base}.gripper"))
-        if closed == opened:
-            raise InputError("encoder_closed_rad equals encoder_open_rad", file=file, key=f"{base}.gripper")
-        gripper = GripperMapping(
-            encoder_closed_rad=closed,
-            encoder_open_rad=opened,
-            width_closed_m=float(g.get("width_closed_m", 0.0)),
-            width_open_m=float(g.get("width_open_m", 0.1)),
-        )
+        gripper = _gripper(_require(arm, "gripper", file=file, key=base), file=file, key=f"{base}.gripper")
         arms[name] = ArmCalibration(T_camera_base=T, encoder_zero_rad=zero, joint_sign=sign, gripper=gripper)
     ordered = {name: arms[name] for name in ARM_NAMES if name in arms}
     return Calibration(arms=ordered, camera=camera)

@@ -2,7 +2,10 @@
 
 Options the contract gives defaults for (``max_joint_gap_ms``, ``min_episode_s``,
 ``max_dropped_frac``, keyframe thresholds) may be set as top-level keys of ``dataset.yaml``;
-the CLI can override them. Unknown keys are kept in ``extra`` so other tools may add their own.
+the CLI can override them. Every value is type- and range-checked here; an unknown key is an
+error naming the nearest known one (a typo must not go unnoticed). The sections other tools read
+(``visual``, ``calibration_board``, ``calibration_session``) and keys starting with ``x-`` / ``x_``
+are kept in ``extra``.
 """
 
 from __future__ import annotations
@@ -12,11 +15,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
 import yaml
 
 from schemas.calibration import ARM_NAMES
 from schemas.errors import InputError
+from schemas.validate import check_keys, describe, mapping, nearest, number, numbers, string
 
 BUILTIN_PREFIX = "builtin:"
 SamplingMode = Literal["none", "keyframes"]
@@ -74,7 +77,7 @@ def robot_type_of(robot_urdf: str) -> str:
 
 def _resolve_urdf(value: Any, *, file: Path, key: str) -> str:
     if not isinstance(value, str) or not value:
-        raise InputError("expected 'builtin:<name>' or a path to a URDF", file=file, key=key)
+        raise InputError(f"expected 'builtin:<name>' or a path to a URDF, got {describe(value)}", file=file, key=key)
     if value.startswith(BUILTIN_PREFIX):
         return value
     path = (file.parent / value).resolve()
@@ -83,68 +86,89 @@ def _resolve_urdf(value: Any, *, file: Path, key: str) -> str:
     return str(path)
 
 
+TOP_KEYS = ("task", "fps", "robot", "exoskeleton", "sampling", "max_joint_gap_ms", "min_episode_s",
+            "max_dropped_frac", "keyframe_thresholds", "visual", "calibration_board", "calibration_session")
+"""Every top-level key of ``dataset.yaml``; another is an error (``x-...`` / ``x_...`` keys are kept in
+``extra`` for other tools). ``visual`` is checked by ``stages.visual.VisualConfig`` before any work,
+``calibration_board`` / ``calibration_session`` by ``calibrate`` (only their types here)."""
+PARSED_KEYS = frozenset(TOP_KEYS[:9])  # the ones DatasetConfig has fields for; the rest go to extra
+ROBOT_KEYS = ("urdf", "arms")
+ARM_KEYS = ("joints", "tcp_link", "tcp_offset_m")
+KEYFRAME_KEYS = ("translation_m", "rotation_rad", "gripper_m")
+
+
 def parse_dataset_config(data: Any, *, file: Path) -> DatasetConfig:
-    """Validate a parsed ``dataset.yaml`` mapping; every problem names the file and key."""
+    """Validate a parsed ``dataset.yaml`` mapping; every problem names the file, the key path and what
+    was expected (types and ranges; unknown keys with the nearest known one)."""
     if not isinstance(data, dict):
-        raise InputError("top level must be a mapping", file=file)
-    known = {"task", "fps", "robot", "exoskeleton", "sampling", "max_joint_gap_ms", "min_episode_s",
-             "max_dropped_frac", "keyframe_thresholds"}
-    task = data.get("task")
-    if not isinstance(task, str) or not task.strip():
-        raise InputError("missing or empty task text", file=file, key="task")
-    robot = data.get("robot")
-    if not isinstance(robot, dict):
+        raise InputError(f"top level must be a mapping, got {describe(data)}", file=file)
+    check_keys(data, TOP_KEYS, file=file, allow_extensions=True)
+    if "task" not in data:
+        raise InputError("missing required key", file=file, key="task")
+    task = string(data["task"], file=file, key="task")
+    if "robot" not in data:
         raise InputError("missing robot section", file=file, key="robot")
+    robot = mapping(data["robot"], file=file, key="robot")
+    check_keys(robot, ROBOT_KEYS, file=file, prefix="robot.")
     if "urdf" not in robot:
         raise InputError("missing required key", file=file, key="robot.urdf")
     robot_urdf = _resolve_urdf(robot["urdf"], file=file, key="robot.urdf")
     arms_raw = robot.get("arms")
     if not isinstance(arms_raw, dict) or not arms_raw:
-        raise InputError("must map arm names (left/right) to joints and tcp_link", file=file, key="robot.arms")
+        raise InputError(f"must map arm names (left/right) to joints and tcp_link, got {describe(arms_raw)}",
+                         file=file, key="robot.arms")
     arms: dict[str, ArmSpec] = {}
     for name, spec in arms_raw.items():
         key = f"robot.arms.{name}"
         if name not in ARM_NAMES:
-            raise InputError(f"unknown arm {name!r}; expected one of {ARM_NAMES}", file=file, key=key)
-        if not isinstance(spec, dict) or "joints" not in spec:
+            hint = nearest(str(name), ARM_NAMES)
+            raise InputError(f"unknown arm {name!r}; expected one of {ARM_NAMES}"
+                             + (f" (did you mean {hint!r}?)" if hint else ""), file=file, key=key)
+        spec = mapping(spec, file=file, key=key)
+        check_keys(spec, ARM_KEYS, file=file, prefix=f"{key}.")
+        if "joints" not in spec:
             raise InputError("missing required key", file=file, key=f"{key}.joints")
         joints = spec["joints"]
-        if not isinstance(joints, list) or len(joints) != 7 or not all(isinstance(j, str) for j in joints):
-            raise InputError("expected a list of 7 joint names", file=file, key=f"{key}.joints")
-        offset = np.asarray(spec.get("tcp_offset_m", [0.0, 0.0, 0.0]), dtype=np.float64).reshape(-1)
-        if offset.shape != (3,):
-            raise InputError(f"expected 3 numbers, got {offset.shape[0]}", file=file, key=f"{key}.tcp_offset_m")
-        arms[name] = ArmSpec(joints=tuple(joints), tcp_link=str(spec.get("tcp_link", "flange")),
+        if not isinstance(joints, list) or len(joints) != 7 or not all(isinstance(j, str) and j for j in joints):
+            raise InputError(f"expected a list of 7 joint names, got {describe(joints)}", file=file,
+                             key=f"{key}.joints")
+        if len(set(joints)) != 7:
+            raise InputError(f"joint names repeat: {joints}", file=file, key=f"{key}.joints")
+        tcp_link = string(spec.get("tcp_link", "flange"), file=file, key=f"{key}.tcp_link")
+        offset = numbers(spec.get("tcp_offset_m", [0.0, 0.0, 0.0]), (3,), file=file, key=f"{key}.tcp_offset_m")
+        arms[name] = ArmSpec(joints=tuple(joints), tcp_link=tcp_link,
                              tcp_offset_m=(float(offset[0]), float(offset[1]), float(offset[2])))
-    exo = data.get("exoskeleton", {"urdf": robot["urdf"]})
-    if not isinstance(exo, dict) or "urdf" not in exo:
+    exo = mapping(data.get("exoskeleton", {"urdf": robot["urdf"]}), file=file, key="exoskeleton")
+    check_keys(exo, ("urdf",), file=file, prefix="exoskeleton.")
+    if "urdf" not in exo:
         raise InputError("missing required key", file=file, key="exoskeleton.urdf")
     exo_urdf = _resolve_urdf(exo["urdf"], file=file, key="exoskeleton.urdf")
     sampling = data.get("sampling", "none")
     if sampling not in ("none", "keyframes"):
-        raise InputError(f"expected 'none' or 'keyframes', got {sampling!r}", file=file, key="sampling")
+        raise InputError(f"expected 'none' or 'keyframes', got {describe(sampling)}", file=file, key="sampling")
     fps = data.get("fps")
-    if fps is not None and (not isinstance(fps, (int, float)) or fps <= 0):
-        raise InputError(f"expected a positive number, got {fps!r}", file=file, key="fps")
-    kt_raw = data.get("keyframe_thresholds") or {}
-    keyframes = KeyframeThresholds(
-        translation_m=float(kt_raw.get("translation_m", KeyframeThresholds.translation_m)),
-        rotation_rad=float(kt_raw.get("rotation_rad", KeyframeThresholds.rotation_rad)),
-        gripper_m=float(kt_raw.get("gripper_m", KeyframeThresholds.gripper_m)),
-    )
+    if fps is not None:
+        fps = number(fps, file=file, key="fps", above=0.0, maximum=1000.0)
+    kt_raw = mapping(data.get("keyframe_thresholds"), file=file, key="keyframe_thresholds", required=False)
+    check_keys(kt_raw, KEYFRAME_KEYS, file=file, prefix="keyframe_thresholds.")
+    kt = {k: number(kt_raw[k], file=file, key=f"keyframe_thresholds.{k}", minimum=0.0)
+          for k in KEYFRAME_KEYS if k in kt_raw}
+    for section in ("visual", "calibration_board", "calibration_session"):
+        mapping(data.get(section), file=file, key=section, required=False)
     ordered = {a: arms[a] for a in ARM_NAMES if a in arms}
     return DatasetConfig(
         task=task.strip(),
         robot_urdf=robot_urdf,
         arms=ordered,
         exoskeleton_urdf=exo_urdf,
-        fps=float(fps) if fps is not None else None,
+        fps=fps,
         sampling=sampling,
-        max_joint_gap_ms=float(data.get("max_joint_gap_ms", 50.0)),
-        min_episode_s=float(data.get("min_episode_s", 2.0)),
-        max_dropped_frac=float(data.get("max_dropped_frac", 0.2)),
-        keyframes=keyframes,
-        extra={k: v for k, v in data.items() if k not in known},
+        max_joint_gap_ms=number(data.get("max_joint_gap_ms", 50.0), file=file, key="max_joint_gap_ms", above=0.0),
+        min_episode_s=number(data.get("min_episode_s", 2.0), file=file, key="min_episode_s", minimum=0.0),
+        max_dropped_frac=number(data.get("max_dropped_frac", 0.2), file=file, key="max_dropped_frac",
+                                minimum=0.0, maximum=1.0),
+        keyframes=KeyframeThresholds(**kt),
+        extra={k: v for k, v in data.items() if k not in PARSED_KEYS},
     )
 
 
@@ -194,4 +218,7 @@ class DatasetPaths:
         files = sorted(self.recordings_dir.glob("*.mcap"))
         if not files:
             raise InputError("no *.mcap files", file=self.recordings_dir)
+        for f in files:
+            if not f.is_file():  # a folder (or a dangling link) named *.mcap: say so, do not crash on it
+                raise InputError("not a file (a recording must be an MCAP file)", file=f)
         return files

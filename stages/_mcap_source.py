@@ -206,7 +206,7 @@ class McapRecording:
                 self._add_channel(channel, schemas.get(channel.schema_id), counts.get(channel.topic, 0))
         if self.damage is not None:
             if not self.salvage:
-                raise InputError(self.damage.describe() + "; rerun with salvage to convert what precedes the damage",
+                raise InputError(self.damage.describe() + "; rerun with --salvage to convert what precedes the damage",
                                  file=self.path, topic=self.damage.last_good_topic,
                                  frame=self.damage.last_good_index)
             log.warning("%s: %s; salvaging what precedes it", self.path, self.damage.describe())

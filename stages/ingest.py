@@ -24,8 +24,11 @@ Decisions where the contract is silent (also in the docstrings below):
   bracketed by that reading alone (gap 0); otherwise the readings just before and just after it
   must be at most ``max_joint_gap_ms`` apart (inclusive).
 * If both colour topics carry messages, the raw one is used (lossless).
-* Equal stamps twice on a topic: the later message is ignored (a colour one counts as the drop
-  ``duplicate_stamp``); a stamp *smaller* than the previous one is ``InputError``.
+* Equal stamps twice on a topic: the later message is ignored, whatever it holds (a colour one
+  counts as the drop ``duplicate_stamp``; joint and depth ones are counted per topic in
+  ``encoder_stats['duplicate_stamps']``); a stamp *smaller* than the previous one is ``InputError``.
+  For encoders this keeps the reading the rig stamped first: a re-sent message repeats it, and
+  two different readings at one instant cannot both be right (averaging would invent a third).
 * ``salvage=True`` converts what precedes damage in a truncated or corrupt file; frames that the
   damage left incomplete, plus (when the span's ``stop`` is known) the colour frames the lost tail
   would have held at the observed frame rate, are counted in ``drops['truncated']`` and in

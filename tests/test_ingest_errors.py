@@ -281,3 +281,23 @@ def test_reference_errors(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="missing required topic") as exc:
         read_reference(p)
     assert exc.value.topic == TOPIC_DEPTH
+
+
+@pytest.mark.parametrize("encoding", ["cdr", "json"])
+def test_duplicate_encoder_stamps_keep_the_first_reading(tmp_path: Path, encoding: str) -> None:
+    """Decision (issue 16): a second joint message with the same header stamp is ignored, whatever it
+    holds (the first reading at a stamp wins), and counted in ``encoder_stats['duplicate_stamps']``."""
+
+    def twice(w: RecordingWriter, t: int, k: int) -> None:
+        std_joints(w, t, k)
+        w.write_joints(t, NAMES, np.full(8, 3.0))  # same stamp, other values: must not be used
+
+    clean = run(write_file(tmp_path / "clean.mcap", encoding))
+    dup = run(write_file(tmp_path / "dup.mcap", encoding, joints=twice))
+    assert dup.n_frames == clean.n_frames == 3
+    np.testing.assert_array_equal(dup.joints_rad["left"], clean.joints_rad["left"])
+    np.testing.assert_array_equal(dup.gripper_width_m["left"], clean.gripper_width_m["left"])
+    n_joint_messages = 5 * 3 + 4
+    assert dup.encoder_stats["duplicate_stamps"] == {TOPIC_JOINTS: n_joint_messages}
+    assert "duplicate_stamps" not in clean.encoder_stats
+    assert dup.drops == clean.drops  # no frame is dropped for it

@@ -114,3 +114,88 @@ def test_concurrent_store_of_the_same_key(tmp_path: Path, monkeypatch: pytest.Mo
     cache.save("s", "k", {"who": "me"})
     assert cache.load("s", "k") == {"who": "other"}
     assert [p.name for p in final.parent.iterdir()] == ["k"]
+
+
+# ── killed writers and concurrent runs (issue 16) ───────────────────
+
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_sweep_removes_only_temporaries_of_dead_writers(tmp_path: Path) -> None:
+    import pipeline.cache as cache_mod
+
+    cache = StageCache(tmp_path / "c")
+    cache.save("ingest", "ab12", {"x": np.arange(3)})
+    folder = cache.entry_dir("ingest", "ab12").parent
+    host = cache_mod._HOST
+    dead = folder / f".ab34.tmp-{host}-{_dead_pid()}-0123abcd"  # a killed run's half entry
+    mine = folder / f".ab56.tmp-{host}-{os.getpid()}-0123abcd"  # this process is writing it
+    other_host = folder / f".ab78.tmp-otherhost{host}-{_dead_pid()}-0123abcd"  # cannot judge from here
+    stale_memo = cache.root / f".file_hashes.json.tmp-{host}-{_dead_pid()}-0123abcd"
+    for d in (dead, mine, other_host):
+        d.mkdir()
+        (d / "a000.npy").write_bytes(b"half")
+    stale_memo.write_text("{")
+    removed = cache.sweep_stale()
+    assert sorted(removed) == sorted([dead, stale_memo])
+    assert mine.is_dir() and other_host.is_dir() and not dead.exists() and not stale_memo.exists()
+    assert cache.load("ingest", "ab12")["x"].tolist() == [0, 1, 2]  # complete entries untouched
+
+
+def test_temporary_names_carry_their_writer(tmp_path: Path) -> None:
+    from pipeline.cache import owner_dead, temp_name
+
+    name = temp_name("abcd")
+    assert name.startswith(".abcd.tmp-") and f"-{os.getpid()}-" in name
+    assert not owner_dead(tmp_path / name)  # our own
+    assert not owner_dead(tmp_path / "abcd")  # not a temporary name at all
+
+
+def test_readers_never_see_a_half_entry_while_another_run_replaces_it(tmp_path: Path) -> None:
+    """One thread re-saves the same key (a forced recompute in another run), one reads it: every read
+    is a complete entry (no FileNotFoundError / KeyError), arrays whole."""
+    import threading
+
+    root = tmp_path / "c"
+    StageCache(root).save("visual", "k", {"a": np.zeros(50_000), "b": np.zeros(10)})
+    errors: list[BaseException] = []
+    stop = threading.Event()
+
+    def writer() -> None:
+        cache = StageCache(root)
+        for i in range(40):
+            cache.save("visual", "k", {"a": np.full(50_000, float(i)), "b": np.full(10, float(i))})
+        stop.set()
+
+    def reader() -> None:
+        cache = StageCache(root)
+        try:
+            while not stop.is_set():
+                v = cache.load("visual", "k")
+                assert v["a"].shape == (50_000,) and v["b"].shape == (10,)
+                assert np.all(v["a"] == v["a"][0])
+        except BaseException as exc:  # reported below, in the test thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=writer), threading.Thread(target=reader)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert not errors, errors[0]
+    assert [p.name for p in StageCache(root).entry_dir("visual", "k").parent.iterdir()] == ["k"]
+
+
+def test_keep_an_entry_another_process_stored(tmp_path: Path) -> None:
+    cache = StageCache(tmp_path / "c")
+    cache.save("s", "k", {"who": "first"})
+    cache.save("s", "k", {"who": "second"}, replace=False)  # not forced: the stored one stands
+    assert cache.load("s", "k") == {"who": "first"}
+    cache.save("s", "k", {"who": "forced"})
+    assert cache.load("s", "k") == {"who": "forced"}

@@ -70,7 +70,37 @@ def test_help(command: str, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exc:
         main([command, "--help"])
     assert exc.value.code == 0
-    assert "usage: python -m pipeline " + command in capsys.readouterr().out
+    assert "usage: airexo-adapt " + command in capsys.readouterr().out
+
+
+def test_version_and_log_level(capsys: pytest.CaptureFixture[str]) -> None:
+    from pipeline.cli import project_version
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out.strip()
+    assert out == f"airexo-adapt {project_version()}" and out.split()[1].startswith("0.1.0")
+    with pytest.raises(SystemExit) as exc:
+        main(["adapt", "a", "b", "--log-level", "loud"])
+    assert exc.value.code == 2 and "--log-level" in capsys.readouterr().err
+    import logging
+
+    before = logging.getLogger().level
+    try:
+        assert main(["adapt", "/nonexistent/ds", "/nonexistent/out", "--log-level", "info"]) == EXIT_INPUT_ERROR
+        assert logging.getLogger().level == logging.INFO
+    finally:
+        logging.getLogger().setLevel(before)
+
+
+def test_console_script_is_the_same_program() -> None:
+    """The installed ``airexo-adapt`` is ``pipeline.cli:main`` (its usage line says so)."""
+    script = Path(sys.executable).with_name("airexo-adapt")
+    if not script.is_file():
+        pytest.skip("airexo-adapt not installed in this environment")
+    proc = subprocess.run([str(script), "--help"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stdout.startswith("usage: airexo-adapt")
 
 
 # ── push ────────────────────────────────────────────────────────────
@@ -134,8 +164,12 @@ def test_visual_options_merge_yaml_and_overrides_and_reject_typos() -> None:
     assert merged["refine"] == "mask-only"  # the override wins over dataset.yaml
     assert merged["masks"]["exo_dilate_px"] == 7  # dataset.yaml kept where not overridden
     assert merged["depth"]["denoise"] is True
-    with pytest.raises(InputError, match="unknown visual option 'refien'"):
+    with pytest.raises(InputError, match="unknown key 'refien'; did you mean 'refine'"):
         visual_config(replace(cfg, extra={}), ["refien=none"])
+    with pytest.raises(InputError, match="key visual.masks.exo_dilate_px: expected an integer, got a string"):
+        visual_config(replace(cfg, extra={"visual": {"masks": {"exo_dilate_px": "7px"}}}), [], Path("/ds"))
+    with pytest.raises(InputError, match="key --visual-set depth.denoise: expected a boolean, got the number 2"):
+        visual_config(cfg, ["depth.denoise=2"])
     with pytest.raises(InputError, match="KEY=VALUE"):
         visual_config(cfg, ["refine"])
 

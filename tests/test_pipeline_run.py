@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 from pathlib import Path
 
 import pytest
@@ -129,3 +130,68 @@ def test_progress_lines(dataset: Path, tmp_path: Path) -> None:
     for stage in ("scan", "ingest", "encoder_to_pose", "visual", "filter", "write"):
         assert f"[{stage}" in text
     assert "rec_000.mcap#1: rejected" in text and "wrote " in text
+
+
+# ── issue 16: killed runs' leftovers, the lock, paths into the inputs ──
+
+def test_stale_staging_of_dead_runs_is_removed_live_ones_kept(dataset: Path, tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        stale = tmp_path / ".out.partial-0badc0de"
+        orphan = tmp_path / ".out.partial-00000000"  # killed before it wrote its owner file
+        alive = tmp_path / ".out.partial-1111aaaa"
+        other = tmp_path / ".other.partial-2222bbbb"  # another OUT's: not ours to judge
+        for folder, pid in ((stale, dead.pid), (orphan, None), (alive, live.pid), (other, dead.pid)):
+            (folder / "dataset").mkdir(parents=True)
+            if pid is not None:
+                (folder / "owner.json").write_text(json.dumps({"pid": pid, "host": socket.gethostname()}))
+        run(dataset, tmp_path / "out")
+        assert not stale.exists() and not orphan.exists()
+        assert alive.is_dir() and other.is_dir()
+        assert leftovers(tmp_path) == sorted(["out", alive.name, other.name])
+    finally:
+        live.kill()
+        live.wait()
+
+
+def test_lock_is_released_after_success_and_failure(dataset: Path, tmp_path: Path) -> None:
+    from pipeline.run import OutputLock
+
+    run(dataset, tmp_path / "out")
+    assert not (tmp_path / ".out.lock").exists()
+    (dataset / "recordings" / "rec_001.mcap").write_text('[6, "boom"]')
+    with pytest.raises(RuntimeError):
+        run(dataset, tmp_path / "out2")
+    assert not (tmp_path / ".out2.lock").exists()
+    lock = OutputLock(tmp_path / "out2")  # not stuck
+    lock.acquire()
+    lock.release()
+
+
+def test_cache_inside_the_inputs_or_the_output_is_refused(dataset: Path, tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="the stage cache lies inside the input dataset"):
+        run(dataset, tmp_path / "out", cache_dir=dataset / "recordings" / "cache")
+    with pytest.raises(InputError, match="the stage cache lies inside the output"):
+        run(dataset, tmp_path / "out", cache_dir=tmp_path / "out" / "cache")
+    with pytest.raises(InputError, match="the output lies inside the input dataset"):
+        run(dataset, dataset / "out")
+    assert leftovers(tmp_path) == [] and sorted(p.name for p in dataset.iterdir()) == [
+        "calibration.yaml", "dataset.yaml", "recordings"]
+
+
+def test_calibration_without_an_arm_of_dataset_yaml_fails_before_any_work(tmp_path: Path) -> None:
+    import yaml
+
+    dataset = write_fake_dataset(tmp_path / "ds", [[8]])
+    data = yaml.safe_load((dataset / "dataset.yaml").read_text())
+    data["robot"]["arms"]["right"] = data["robot"]["arms"]["left"]
+    (dataset / "dataset.yaml").write_text(yaml.safe_dump(data))
+    with pytest.raises(InputError) as exc:
+        run(dataset, tmp_path / "out")
+    assert exc.value.file == str(dataset / "calibration.yaml") and exc.value.key == "arms.right"
+    assert leftovers(tmp_path) == []  # no cache either: nothing ran
