@@ -84,6 +84,11 @@ class MaskConfig:
         levels, every channel) of what the pixel showed when the scene there last lay still (the
         still-scene plate): the foot of a toy behind a passing forearm is not the forearm's outline.
         0: off. Needs the scene rule (its depth stillness).
+    front_tol_per_m2: a pixel inside the rendered exoskeleton nearer than the render by more than this
+        times z^2 (mm, z in m) may be a held object in front of a finger; it is the object's when it
+        continues a kept object's surface and looks like it (:func:`free_exo_ring`).
+    close_gaps: fill seams up to two pixels wide and pinholes inside the human mask (not over kept
+        objects).
     """
 
     exo_dilate_px: int = 3
@@ -105,6 +110,8 @@ class MaskConfig:
     object_max_height_m: float = 0.25
     uncertain_height_frac: float = 0.6
     plate_tol: int = 24
+    front_tol_per_m2: float = 10.0
+    close_gaps: bool = True
 
 
 class PersonSegmenter(Protocol):
@@ -353,8 +360,11 @@ def median_nonzero(stack_mm: np.ndarray) -> np.ndarray:
 
 
 _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+_SQUARE = np.ones((3, 3), np.uint8)
 STILL_SURE_FRAMES = 12
 """A remembered object whose depth has stayed put this many frames (1 s at 12 Hz) is at rest: not unsure."""
+FREE_EXTRA_STEPS = 4
+"""Steps beyond the exoskeleton dilation that :func:`free_exo_ring` may reach into the silhouette itself."""
 PLATE_STILL_FRAMES = 3
 """Frames a pixel's depth must have stayed put before the still-scene plate learns its colour (as the
 inpainter's ``still_frames``)."""
@@ -429,6 +439,33 @@ def same_surface_neighbours(region: np.ndarray, pixels: np.ndarray, depth_mm: np
         same = flat_r[j] & (d_j > 0) & (np.abs(d_self - d_j) <= tol_mm + tol_frac * np.minimum(d_self, d_j))
         hit[inside] |= same
     out.ravel()[idx[hit]] = True
+    return out
+
+
+def close_gaps(mask: np.ndarray) -> np.ndarray:
+    """Pixels outside ``mask`` that a 3x3 closing adds: seams up to two pixels wide and pinholes inside it."""
+    box = bbox(mask, 2)
+    out = np.zeros(mask.shape, dtype=bool)
+    if box is None:
+        return out
+    m = _as_u8(np.ascontiguousarray(mask[box]))
+    closed = cv2.morphologyEx(m, cv2.MORPH_CLOSE, _SQUARE, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    out[box] = (closed > m)
+    return out
+
+
+def in_front_of_render(pixels: np.ndarray, render_depth_m: np.ndarray, depth_mm: np.ndarray,
+                       tol_per_m2: float) -> np.ndarray:
+    """``pixels`` whose recorded depth is nearer than the rendered depth by more than ``tol_per_m2 * z^2``
+    mm (z in m; about 3 sigma of a stereo camera's noise), on flat indices of the sparse ``pixels``."""
+    out = np.zeros(pixels.shape, dtype=bool)
+    idx = np.flatnonzero(pixels)
+    if idx.size == 0:
+        return out
+    z_m = render_depth_m.ravel()[idx].astype(np.float32)
+    d_mm = depth_mm.ravel()[idx].astype(np.float32)
+    front = (d_mm > 0) & (d_mm < z_m * np.float32(1000.0) - np.float32(tol_per_m2) * z_m * z_m)
+    out.ravel()[idx[front]] = True
     return out
 
 
@@ -666,10 +703,14 @@ class HumanMasker:
             still = self._still.update(depth_mm)
             connected = self._scene_people(depth_mm, weak, exo, protected, cand, seeds, objects, uncertain, still,
                                            rgb)
-            if cfg.exo_dilate_px > 0:
-                keep = objects if protected is None else objects | protected
-                freed = free_exo_ring(exo & ~exo_mask, keep, exo_mask, depth_mm, rgb, cfg.exo_dilate_px,
-                                      cfg.edge_tol_mm, cfg.edge_tol_frac)
+            keep = objects if protected is None else objects | protected
+            if keep.any() and exo.any():
+                # the ring, and silhouette pixels a little in front of the rendered link (a toy held
+                # against the far finger is nearer than it by less than the foreground tolerance)
+                contested = exo & ~exo_mask
+                contested |= in_front_of_render(exo & exo_mask, exo_depth_m, depth_mm, cfg.front_tol_per_m2)
+                freed = free_exo_ring(contested, keep, exo_mask & ~contested, depth_mm, rgb,
+                                      cfg.exo_dilate_px + FREE_EXTRA_STEPS, cfg.edge_tol_mm, cfg.edge_tol_frac)
                 exo &= ~freed
                 objects |= freed
         elif cfg.bridge_px > 0:
@@ -694,6 +735,13 @@ class HumanMasker:
         hands &= ~objects  # the dilation grows into the background and depth edges, never into an object
         if protected is not None:
             hands &= ~protected
+        if cfg.close_gaps:
+            # a seam a pixel or two wide left between two human parts (the exoskeleton's edge and a
+            # sleeve, a depth edge neither surface claimed) is the person too, unless it is a kept object's
+            seam = close_gaps(hands | exo) & ~objects
+            if protected is not None:
+                seam &= ~protected
+            hands |= seam
         uncertain &= ~hands
         human = hands | exo
         if still is not None and cfg.plate_tol > 0:

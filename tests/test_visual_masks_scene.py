@@ -8,7 +8,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.masks import HumanMasker, MaskConfig, SupportPlane, depth_edges, fit_support_plane, free_exo_ring
+from stages.masks import (
+    HumanMasker,
+    MaskConfig,
+    SupportPlane,
+    close_gaps,
+    depth_edges,
+    fit_support_plane,
+    free_exo_ring,
+    in_front_of_render,
+)
 
 H, W = 120, 160
 K = np.array([[120.0, 0.0, 80.0], [0.0, 120.0, 60.0], [0.0, 0.0, 1.0]])
@@ -254,3 +263,41 @@ def test_exo_ring_pixels_continuing_an_object_are_freed() -> None:
     expect[2, 11] = False  # finger-coloured: stays exoskeleton
     assert np.array_equal(freed, expect)
     assert not free_exo_ring(ring, np.zeros((h, w), bool), silhouette, depth, rgb, 3, 10.0, 0.02).any()
+
+
+def test_held_toy_in_front_of_the_rendered_finger_is_freed() -> None:
+    """Inside the rendered silhouette, a toy 30 mm nearer than the finger (less than the foreground tolerance)
+    continuing the kept toy and looking like it is the toy's; the finger's own pixels stay exoskeleton."""
+    h, w = 9, 30
+    depth = np.full((h, w), 1500, np.uint16)
+    rgb = np.full((h, w, 3), 100, np.uint8)
+    silhouette = np.zeros((h, w), bool)
+    silhouette[:, 8:20] = True  # the render covers the toy's right part (calibration error)
+    render_m = np.where(silhouette, 1.330, 0.0).astype(np.float32)
+    depth[:, 12:20] = 1332  # the finger itself
+    rgb[:, 12:20] = (30, 30, 30)
+    depth[:, 0:12] = 1300  # the toy, 30 mm in front of the finger's render
+    rgb[:, 0:12] = (200, 180, 40)
+    front = in_front_of_render(silhouette, render_m, depth, 10.0)  # 10 * 1.33^2 = 17.7 mm
+    assert front[:, 8:12].all() and not front[:, 12:].any() and not front[:, :8].any()
+    objects = np.zeros((h, w), bool)
+    objects[:, 0:8] = True
+    freed = free_exo_ring(front, objects, silhouette & ~front, depth, rgb, 7, 10.0, 0.02)
+    assert np.array_equal(freed, front)
+
+
+def test_close_gaps_fills_seams_not_wide_openings() -> None:
+    mask = np.zeros((12, 12), bool)
+    mask[2:10, 2:5] = True
+    mask[2:10, 6:9] = True  # a one-pixel seam at column 5 between two parts
+    mask[4, 3] = False  # a pinhole
+    added = close_gaps(mask)
+    assert added[2:10, 5].all() and added[4, 3]
+    wide = np.zeros((12, 12), bool)
+    wide[2:10, 1:4] = True
+    wide[2:10, 7:10] = True  # three pixels apart: an opening, not a seam
+    assert not close_gaps(wide)[3:9, 4:7].any()
+    two = np.zeros((12, 12), bool)
+    two[2:10, 1:4] = True
+    two[2:10, 6:9] = True  # two pixels apart: the widest seam it fills
+    assert close_gaps(two)[3:9, 4:6].all()
