@@ -77,6 +77,46 @@ eval-policy:  ## make eval-policy CKPT=<.../pretrained_model> DATASET=<converted
 compare-policies:  ## RISE-2 vs LeRobot's diffusion on the converted sample, same step budget (CPU, ~15 min)
 	DATASET=$(if $(filter $(SAMPLE_DIR),$(DATASET)),outputs/sample,$(DATASET)) bash policies/rise2/scripts/compare_with_diffusion.sh $(ARGS)
 
+# LeRobot's own tools on a converted dataset (DATASET_DIR=<converted dataset>, default OUT = outputs/sample).
+# ACT / diffusion cannot take the 1-channel depth video: they train on a colour + state copy (<dataset>_rgb,
+# made with LeRobot's remove_feature and refreshed when the dataset is converted again).
+.PHONY: lr-dataset rgb-only train-act train-diffusion viz
+LR_DATASET = $(patsubst %/,%,$(if $(DATASET_DIR),$(DATASET_DIR),$(OUT)))
+LR_NEEDS_ADAPT = $(if $(filter $(SAMPLE_DIR),$(DATASET)),$(if $(DATASET_DIR),,yes))
+STEPS ?= 1000
+EPISODE ?= 0
+VIZ_OUT ?= outputs/viz
+
+lr-dataset:
+	@test -f $(LR_DATASET)/meta/info.json || { test -n "$(LR_NEEDS_ADAPT)" && \
+	  echo "no converted dataset at $(LR_DATASET); converting the sample first (make adapt)" && \
+	  $(MAKE) --no-print-directory adapt ARGS=; } || { echo "no LeRobot dataset at $(LR_DATASET)"; exit 2; }
+
+rgb-only: lr-dataset  ## colour + state copy of a converted dataset -> <dataset>_rgb (DATASET_DIR=<dataset>)
+	$(PY) -m pipeline.lerobot_tools rgb-only $(LR_DATASET) $(LR_DATASET)_rgb --overwrite
+
+train-act: lr-dataset  ## LeRobot's ACT on colour + state, CPU, offline: make train-act [DATASET_DIR=…] [STEPS=…] [ARGS=…]
+	$(PY) -m pipeline.lerobot_tools train act $(LR_DATASET) --steps $(STEPS) -- $(ARGS)
+
+train-diffusion: lr-dataset  ## LeRobot's Diffusion Policy on colour + state, CPU, offline (as train-act)
+	$(PY) -m pipeline.lerobot_tools train diffusion $(LR_DATASET) --steps $(STEPS) -- $(ARGS)
+
+viz: lr-dataset  ## rerun recording of one episode (colour, depth, state, action): make viz EPISODE=k -> outputs/viz/*.rrd
+	$(PY) -m pipeline.lerobot_tools viz $(LR_DATASET) --episode $(EPISODE) --out $(VIZ_OUT)
+
+# RISE-2 learning proof: the reach task (toys at random 3-D positions), converted, then RISE-2 vs diffusion.
+REACH_DIR ?= data/reach
+REACH_OUT ?= outputs/reach
+LEARN_STEPS ?= 2000
+.PHONY: rise2-learning
+$(REACH_DIR)/dataset.yaml:
+	$(PY) -m sample --reach --out $(REACH_DIR)
+$(REACH_OUT)/meta/info.json: $(REACH_DIR)/dataset.yaml
+	$(PY) -m pipeline adapt $(REACH_DIR) $(REACH_OUT) --overwrite $(if $(WORKERS),--workers $(WORKERS))
+
+rise2-learning: $(REACH_OUT)/meta/info.json  ## RISE-2 vs diffusion vs hold-pose on the reach task (CPU, ~75 min at LEARN_STEPS=2000) -> outputs/rise2_learning.json
+	$(PY) -m lerobot_policy_rise2.learning --dataset-root $(REACH_OUT) --steps $(LEARN_STEPS) $(ARGS)
+
 PLAY ?= $(SAMPLE_DIR)/play
 CN_OUT = $(if $(filter command line,$(origin OUT)),$(OUT),outputs/controlnet)
 

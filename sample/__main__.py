@@ -1,4 +1,4 @@
-"""``python -m sample --out DIR [--seed 0] [--episodes 3] [--short] [--mode recorded|teleop] [--hard]``."""
+"""``python -m sample --out DIR [--seed 0] [--episodes 3] [--short] [--mode recorded|teleop] [--hard] [--reach]``."""
 
 from __future__ import annotations
 
@@ -22,9 +22,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--hard", action="store_true",
                         help="hard cases: a hand from the border, torso and head, loose sleeves, a pushed box, "
                              "scene-like skin and cloth colours, blur and flying depth pixels (see sample.hard)")
+    parser.add_argument("--reach", action="store_true",
+                        help="the reach task instead (RISE-2 learning proof): each arm picks its toy from a "
+                             "randomised 3-D position, 36 short half-resolution episodes (see sample.reach_task)")
     args = parser.parse_args(argv)
-    summary = generate_sample(args.out, seed=args.seed, n_episodes=args.episodes, short=args.short, mode=args.mode,
-                              ideal_encoders=args.ideal_encoders, hard=args.hard)
+    if args.reach:
+        from sample.reach_task import DEFAULT_REACH_EPISODES, generate_reach_task
+
+        summary = generate_reach_task(args.out, seed=args.seed, n_episodes=args.episodes or DEFAULT_REACH_EPISODES)
+    else:
+        summary = generate_sample(args.out, seed=args.seed, n_episodes=args.episodes, short=args.short, mode=args.mode,
+                                  ideal_encoders=args.ideal_encoders, hard=args.hard)
     for ep in summary.episodes:
         print(f"episode {ep['index']}: {ep['source']}, {ep['frames']} frames, {ep['duration_s']} s, "
               f"task {ep['task']!r}")

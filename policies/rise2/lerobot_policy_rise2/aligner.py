@@ -9,6 +9,11 @@ from torch import Tensor, nn
 from .sparse import CoordinateCache, SparseResNet, SparseTensor, TorchBackend, cell_means
 
 
+def _at_least_float32(x: Tensor) -> Tensor:
+    """bf16/fp16 -> float32; float32/float64 unchanged."""
+    return x.float() if x.dtype in (torch.float16, torch.bfloat16) else x
+
+
 def idw_interpolate(seeds: Tensor, refs: Tensor, ref_feats: Tensor, k: int = 3, eps: float = 1e-6) -> Tensor:
     """Weighted spatial interpolation (paper eq. 1) for one sample.
 
@@ -101,11 +106,17 @@ class SpatialAligner(nn.Module):
     def interpolate(self, seeds: SparseTensor, seed_xyz: Tensor, ref_xyz: Tensor, ref_feats: Tensor) -> Tensor:
         """Per-seed interpolated dense features (N, C_dense); `ref_xyz` (B, m, 3), `ref_feats` (B, m, C)."""
         b = seeds.coords[:, 0]
-        out = ref_feats.new_zeros(seed_xyz.shape[0], ref_feats.shape[-1])
-        for i in range(ref_feats.shape[0]):
-            rows = torch.nonzero(b == i, as_tuple=True)[0]
-            if rows.numel():
-                out[rows] = idw_interpolate(seed_xyz[rows], ref_xyz[i], ref_feats[i], self.num_neighbors)
+        # float32 throughout (also under autocast, where the dense features arrive in bf16/fp16): metric
+        # distances and their inverse weights need the precision, and index_put needs one dtype.
+        with torch.autocast(device_type=ref_feats.device.type, enabled=False):
+            feats, seed_xyz, ref_xyz = (_at_least_float32(x) for x in (ref_feats, seed_xyz, ref_xyz))
+            out = feats.new_zeros(seed_xyz.shape[0], feats.shape[-1])
+            for i in range(feats.shape[0]):
+                rows = torch.nonzero(b == i, as_tuple=True)[0]
+                if rows.numel():
+                    out[rows] = idw_interpolate(seed_xyz[rows], ref_xyz[i], feats[i], self.num_neighbors).to(
+                        out.dtype
+                    )
         return out
 
     def forward(
@@ -132,10 +143,11 @@ class SpatialAligner(nn.Module):
         out = self.net(SparseTensor(feats=fused, stride=1, cache=CoordinateCache(seeds.coords, 1)))
         coords = out.coords
         xyz = cell_means(out.cache, seed_xyz, 1, out.stride)
-        pos = self.pos(xyz)
+        with torch.autocast(device_type=xyz.device.type, enabled=False):
+            pos = self.pos(_at_least_float32(xyz))  # not in half precision: the arguments reach hundreds of rad
         T = self.max_num_tokens
         tokens = out.feats.new_zeros(batch_size, T, self.out_channels)
-        pos_emb = out.feats.new_zeros(batch_size, T, self.out_channels)
+        pos_emb = pos.new_zeros(batch_size, T, self.out_channels)
         pad = torch.ones(batch_size, T, dtype=torch.bool, device=out.feats.device)
         b = coords[:, 0]
         # Rows are sorted by (b, x, y, z): rank of each row inside its sample.

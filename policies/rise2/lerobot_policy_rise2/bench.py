@@ -53,6 +53,7 @@ from typing import Any
 import torch
 
 from .compare_baselines import SAMPLE_WORKSPACE_MAX, SAMPLE_WORKSPACE_MIN, rise2_cpu_args
+from .dense import MissingBackboneWeightsError
 from .testing import tiny_cli_args
 
 logger = logging.getLogger(__name__)
@@ -553,7 +554,7 @@ def main(argv: list[str] | None = None) -> int:
             extra_args=extra,
             json_path=a.json or None,
         )
-    except DatasetMissingError as exc:
+    except (DatasetMissingError, MissingBackboneWeightsError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(format_result(res))

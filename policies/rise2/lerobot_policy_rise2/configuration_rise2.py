@@ -14,6 +14,19 @@ WORKSPACE_PRESETS: dict[str, tuple[tuple[float, float, float], tuple[float, floa
     "airexo": ((-0.70, -0.30, 0.75), (0.70, 0.45, 1.40)),
 }
 
+#: Action translation normalisation boxes of the authors' code (camera frame, m), per data kind: larger than the
+#: crop boxes, so that targets outside the cloud (and augmented targets) stay inside [-1, 1] after normalisation.
+ACTION_RANGE_PRESETS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "teleop": ((-0.90, -0.50, 0.60), (0.90, 0.75, 1.75)),
+    "airexo": ((-0.90, -0.50, 0.45), (0.90, 0.65, 1.60)),
+}
+
+#: Values of `action_range`.
+ACTION_RANGE_MODES = ("auto", "teleop", "airexo", "dataset", "workspace")
+
+#: Values of `transformer_type`.
+TRANSFORMER_TYPES = ("cross", "self")
+
 #: Default input resolution (width, height) of each dense backbone (Appendix B, "Image").
 DENSE_DEFAULT_RESIZE_WH: dict[str, tuple[int, int]] = {"dinov2": (448, 252), "resnet18": (640, 360)}
 
@@ -28,7 +41,11 @@ class RISE2Config(PreTrainedConfig):
 
     Defaults reproduce Appendix B of the AirExo-2 paper (DINOv2-base with LoRA, 5 mm voxels, M=3 aligner,
     4-block transformer with d_model 512 / d_ff 2048, CNN diffusion head with 100 train / 20 inference DDIM
-    steps, horizon 20). Every size is configurable so that tests can run tiny models on a CPU.
+    steps, horizon 20) and, where the paper is silent, the authors' public code (cross-attention transformer
+    blocks with a final LayerNorm, U-Net down dims (256, 512), LoRA also on the patch embedding, point-cloud
+    augmentation, the larger action normalisation boxes). Every size is configurable so that tests can run
+    tiny models on a CPU; the plugin's earlier variants stay selectable (`transformer_type="self"`,
+    `unet_down_dims=(256, 512, 1024)`, `lora_patch_embed=False`, `point_aug=False`, `action_range="workspace"`).
 
     Observation / action layout:
         n_obs_steps: Observation frames fed to the policy; RISE-2 uses only the current frame (must be 1).
@@ -50,9 +67,17 @@ class RISE2Config(PreTrainedConfig):
         camera_K: 3x3 pinhole intrinsics (row-major nested list) of the depth/colour camera at
             `camera_width` x `camera_height`. None: read from `meta/airexo.json`. Stored in the checkpoint, so a
             trained policy needs no dataset at inference time.
+        action_range: Where the translation normalisation box (mapped to [-1, 1], the range DDIM clips to)
+            comes from: "teleop" / "airexo" (the authors' boxes `ACTION_RANGE_PRESETS`, larger than the crop
+            boxes), "dataset" (the training actions' min/max from the dataset statistics, widened by
+            `action_range_margin_m` and, with point augmentation, by its translation), "workspace" (the crop
+            box; the pre-2026 behaviour, which cannot reach targets outside the crop) or "auto" (default: the
+            preset of `workspace` for "teleop"/"airexo", "dataset" for a custom workspace). Resolved at
+            construction into `action_translation_min/max`, which are stored in the checkpoint.
+        action_range_margin_m: Margin added on each side of the dataset range for `action_range="dataset"`.
         action_translation_min: Lower corner (xyz, m, camera frame) used to normalise TCP translations to
-            [-1, 1]. None: the workspace box minimum.
-        action_translation_max: Upper corner of the translation normalisation box. None: workspace maximum.
+            [-1, 1]. None: from `action_range`; set explicitly it overrides `action_range`.
+        action_translation_max: Upper corner of the translation normalisation box (see `action_translation_min`).
         gripper_width_range_m: (min, max) gripper width in metres mapped to [-1, 1].
         normalization_mapping: LeRobot processor normalisation per feature type. All IDENTITY: the policy
             normalises images (ImageNet statistics) and actions (workspace box) itself.
@@ -65,6 +90,17 @@ class RISE2Config(PreTrainedConfig):
         depth_resize_wh: (width, height) the depth image is resized to (nearest) before back-projection;
             intrinsics are rescaled accordingly (paper: 640 x 360).
         voxel_size_m: Voxel edge for point-cloud quantisation (paper: 5 mm).
+
+    Point-cloud augmentation (training only; authors' code, `train.augmentation.point`):
+        point_aug: Randomly move the scene in training: one rigid motion per sample, a rotation by Euler
+            angles drawn uniformly in +-`point_aug_rotation_deg` about the centre of the cropped cloud, then a
+            translation drawn uniformly in +-`point_aug_translation_m`; the same motion is applied to the
+            points, the reference coordinates of the dense features and the action targets (translations and
+            rotations). A draw that would move a target outside the normalisation box is drawn again (up to
+            `point_aug_max_tries`, then the sample is left unaugmented). Never applied in eval mode.
+        point_aug_translation_m: Per-axis translation bound (authors: 0.2 m).
+        point_aug_rotation_deg: Per-axis Euler-angle bound (authors: 30 degrees).
+        point_aug_max_tries: Draws per sample before giving up (see `point_aug`).
 
     Sparse encoder (Appendix B table, "Sparse Encoder" column; MinkResNet-style, xyz-only input):
         sparse_backend: Sparse convolution implementation: "torch" (pure PyTorch, default, exact), "spconv"
@@ -90,6 +126,7 @@ class RISE2Config(PreTrainedConfig):
         lora_rank: LoRA rank.
         lora_alpha: LoRA alpha (scaling alpha / sqrt(rank) with rsLoRA).
         lora_dropout: Dropout on the LoRA branch.
+        lora_patch_embed: Also adapt DINOv2's patch-embedding projection (a conv; authors' code: yes).
         dense_out_dim: Channels of the projected 2D feature map (paper: 128).
         image_resize_wh: (width, height) the colour image is resized to. None: 448 x 252 for DINOv2,
             640 x 360 for ResNet-18. For DINOv2 both must be multiples of the patch size.
@@ -118,10 +155,17 @@ class RISE2Config(PreTrainedConfig):
         d_model: Token / readout channels (paper: 512); also the aligner's final_conv width.
         n_heads: Attention heads.
         n_layers: Transformer blocks (paper: 4).
+        transformer_type: "cross" (authors' code: DETR decoder layers without self-attention; the queries
+            start as the point tokens plus a zero readout token and evolve, the keys/values stay the original
+            tokens, the positional encoding is added to the keys only, post-norm, a final LayerNorm, Xavier
+            initialisation) or "self" (the plugin's earlier variant: self-attention over the evolving tokens,
+            positional encoding on queries and keys, no final LayerNorm). In both, point tokens attend to point
+            tokens and the readout token to all.
         dim_feedforward: Feed-forward width (paper: 2048).
         dropout: Transformer dropout.
         pos_temperature: Temperature of the sparse sinusoidal positional encoding.
-        unet_down_dims: Channels of the 1-D conditional U-Net levels (Diffusion Policy's CNN head).
+        unet_down_dims: Channels of the 1-D conditional U-Net levels (Diffusion Policy's CNN head; authors'
+            code: (256, 512), 19.6 M parameters; Diffusion Policy's default (256, 512, 1024) is selectable).
         unet_kernel_size: Temporal kernel of the U-Net convolutions.
         unet_n_groups: Group-norm groups in the U-Net.
         diffusion_step_embed_dim: Width of the diffusion-step embedding.
@@ -154,6 +198,8 @@ class RISE2Config(PreTrainedConfig):
     camera_width: int | None = None
     camera_height: int | None = None
     camera_K: list[list[float]] | None = None
+    action_range: str = "auto"
+    action_range_margin_m: float = 0.05
     action_translation_min: tuple[float, float, float] | None = None
     action_translation_max: tuple[float, float, float] | None = None
     gripper_width_range_m: tuple[float, float] = (0.0, 0.1)
@@ -172,6 +218,12 @@ class RISE2Config(PreTrainedConfig):
     depth_resize_wh: tuple[int, int] = (640, 360)
     voxel_size_m: float = 0.005
 
+    # Point-cloud augmentation (training only).
+    point_aug: bool = True
+    point_aug_translation_m: tuple[float, float, float] = (0.2, 0.2, 0.2)
+    point_aug_rotation_deg: tuple[float, float, float] = (30.0, 30.0, 30.0)
+    point_aug_max_tries: int = 10
+
     # Sparse encoder.
     sparse_backend: str = "torch"
     sparse_init_dim: int = 32
@@ -188,6 +240,7 @@ class RISE2Config(PreTrainedConfig):
     lora_rank: int = 16
     lora_alpha: float = 16.0
     lora_dropout: float = 0.1
+    lora_patch_embed: bool = True
     dense_out_dim: int = 128
     image_resize_wh: tuple[int, int] | None = None
     dino_hidden_size: int = 768
@@ -210,10 +263,11 @@ class RISE2Config(PreTrainedConfig):
     d_model: int = 512
     n_heads: int = 8
     n_layers: int = 4
+    transformer_type: str = "cross"
     dim_feedforward: int = 2048
     dropout: float = 0.1
     pos_temperature: float = 10000.0
-    unet_down_dims: tuple[int, ...] = (256, 512, 1024)
+    unet_down_dims: tuple[int, ...] = (256, 512)
     unet_kernel_size: int = 5
     unet_n_groups: int = 8
     diffusion_step_embed_dim: int = 256
@@ -249,6 +303,14 @@ class RISE2Config(PreTrainedConfig):
         lo, hi = self.workspace_bounds
         if any(a >= b for a, b in zip(lo, hi, strict=True)):
             raise ValueError(f"empty workspace box {lo} .. {hi}")
+        if self.action_range not in ACTION_RANGE_MODES:
+            raise ValueError(f"action_range must be one of {list(ACTION_RANGE_MODES)}, got {self.action_range!r}")
+        if self.transformer_type not in TRANSFORMER_TYPES:
+            raise ValueError(
+                f"transformer_type must be one of {list(TRANSFORMER_TYPES)}, got {self.transformer_type!r}"
+            )
+        if any(v < 0 for v in (*self.point_aug_translation_m, *self.point_aug_rotation_deg)):
+            raise ValueError("point_aug_translation_m / point_aug_rotation_deg must be >= 0")
         if self.sparse_backend not in ("torch", "spconv", "minkowski"):
             raise ValueError(f"sparse_backend must be 'torch', 'spconv' or 'minkowski', got {self.sparse_backend!r}")
         if self.dense_backbone not in DENSE_DEFAULT_RESIZE_WH:
@@ -298,9 +360,30 @@ class RISE2Config(PreTrainedConfig):
         return lo, hi  # type: ignore[return-value]
 
     @property
+    def resolved_action_range(self) -> str:
+        """`action_range` with "auto" resolved (preset of the workspace, else "dataset")."""
+        if self.action_range != "auto":
+            return self.action_range
+        return self.workspace if self.workspace in ACTION_RANGE_PRESETS else "dataset"
+
+    @property
     def translation_bounds(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        """(min xyz, max xyz) used to normalise action translations."""
-        lo, hi = self.workspace_bounds
+        """(min xyz, max xyz) used to normalise action translations.
+
+        Explicit `action_translation_min/max` win; otherwise the preset box of `action_range`, or for
+        "dataset" (not yet resolved from statistics) and "workspace" the crop box, for "dataset" widened by
+        the margin and the augmentation translation.
+        """
+        mode = self.resolved_action_range
+        if mode in ACTION_RANGE_PRESETS:
+            lo, hi = ACTION_RANGE_PRESETS[mode]
+        else:
+            lo, hi = self.workspace_bounds
+            if mode == "dataset":
+                aug = self.point_aug_translation_m if self.point_aug else (0.0, 0.0, 0.0)
+                pad = [self.action_range_margin_m + t for t in aug]
+                lo = tuple(a - p for a, p in zip(lo, pad, strict=True))
+                hi = tuple(b + p for b, p in zip(hi, pad, strict=True))
         lo = tuple(self.action_translation_min) if self.action_translation_min is not None else lo
         hi = tuple(self.action_translation_max) if self.action_translation_max is not None else hi
         return lo, hi

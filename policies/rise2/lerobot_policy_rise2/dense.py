@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import socket
 from pathlib import Path
+from urllib.parse import urlparse
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -19,6 +22,84 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 #: Module-name suffixes that receive LoRA adapters (old and new transformers DINOv2 naming).
 LORA_TARGET_SUFFIXES = ("q_proj", "k_proj", "v_proj", "o_proj", "query", "key", "value", "dense", "fc1", "fc2")
+
+#: The patch-embedding projection (a Conv2d) that LoRA also adapts with `lora_patch_embed` (authors' code).
+LORA_PATCH_EMBED_SUFFIX = "projection"
+
+#: Seconds to wait for a TCP connection to a weight host before declaring it unreachable.
+PROBE_TIMEOUT_S = 3.0
+
+
+class MissingBackboneWeightsError(RuntimeError):
+    """Pretrained dense-backbone weights are neither local nor downloadable; the message is one line."""
+
+
+def _offline() -> bool:
+    return any(os.environ.get(k, "").strip().lower() in ("1", "true", "yes", "on") for k in (
+        "HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE"))
+
+
+def _reachable(url: str, timeout: float = PROBE_TIMEOUT_S) -> bool:
+    """One TCP connection attempt to the host of `url` (instead of a library's retry loop)."""
+    u = urlparse(url)
+    try:
+        with socket.create_connection((u.hostname, u.port or (443 if u.scheme == "https" else 80)), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def _missing(weight: str, why: str, backbone: str) -> MissingBackboneWeightsError:
+    local = "a local save_pretrained folder" if backbone == "dinov2" else "a local state-dict file"
+    return MissingBackboneWeightsError(
+        f"RISE-2: {backbone} weights {weight!r} are {why}; use --policy.dense_weights=<{local}> or "
+        "--policy.dense_weights=null (random initialisation)"
+    )
+
+
+def _load_dinov2(source: str):  # -> transformers.Dinov2Model
+    """`Dinov2Model.from_pretrained(source)`, but a missing weight is one `MissingBackboneWeightsError` line."""
+    from transformers import Dinov2Model
+
+    if Path(source).exists():
+        return Dinov2Model.from_pretrained(source)
+    try:  # the Hugging Face cache first: no network at all
+        return Dinov2Model.from_pretrained(source, local_files_only=True)
+    except OSError:
+        pass
+    if _offline():
+        raise _missing(source, "not in the Hugging Face cache and HF_HUB_OFFLINE=1", "dinov2") from None
+    from huggingface_hub import constants
+
+    if not _reachable(constants.ENDPOINT):
+        raise _missing(source, f"not in the Hugging Face cache and {constants.ENDPOINT} is unreachable", "dinov2")
+    try:
+        return Dinov2Model.from_pretrained(source)
+    except OSError as e:
+        raise _missing(source, f"not downloadable ({type(e).__name__})", "dinov2") from e
+
+
+def _load_resnet18_state(source: str) -> dict:
+    """A ResNet-18 state dict from a file or torchvision's weight enum (cache, else one download attempt)."""
+    import torchvision
+
+    if Path(source).exists():
+        return torch.load(source, map_location="cpu", weights_only=True)
+    try:
+        weights = torchvision.models.get_weight(f"ResNet18_Weights.{source}")
+    except (KeyError, ValueError, AttributeError) as e:
+        raise _missing(source, "not a file and not a torchvision ResNet18_Weights name", "resnet18") from e
+    cached = Path(torch.hub.get_dir()) / "checkpoints" / Path(urlparse(weights.url).path).name
+    if not cached.exists():
+        if _offline():
+            raise _missing(f"ResNet18_Weights.{source}", f"not in {cached.parent} and offline", "resnet18")
+        if not _reachable(weights.url):
+            raise _missing(f"ResNet18_Weights.{source}", f"not in {cached.parent} and "
+                           f"{urlparse(weights.url).hostname} is unreachable", "resnet18")
+    try:
+        return weights.get_state_dict(progress=False)
+    except OSError as e:
+        raise _missing(f"ResNet18_Weights.{source}", f"not downloadable ({type(e).__name__})", "resnet18") from e
 
 
 def _weights_source(config: RISE2Config) -> str | None:
@@ -38,7 +119,7 @@ class DinoV2Encoder(nn.Module):
         if config.dense_backbone_config_json is not None and (not load_weights or source is None):
             model = Dinov2Model(Dinov2Config.from_dict(json.loads(config.dense_backbone_config_json)))
         elif source is not None and load_weights:
-            model = Dinov2Model.from_pretrained(source)
+            model = _load_dinov2(source)
         else:
             hidden = config.dino_hidden_size
             model = Dinov2Model(
@@ -63,9 +144,12 @@ class DinoV2Encoder(nn.Module):
         if mode == "lora":
             from peft import LoraConfig, inject_adapter_in_model
 
+            wanted = set(LORA_TARGET_SUFFIXES)
+            if config.lora_patch_embed:
+                wanted.add(LORA_PATCH_EMBED_SUFFIX)
             targets = sorted(
-                {n.split(".")[-1] for n, m in model.named_modules() if isinstance(m, nn.Linear)}
-                & set(LORA_TARGET_SUFFIXES)
+                {n.split(".")[-1] for n, m in model.named_modules() if isinstance(m, (nn.Linear, nn.Conv2d))}
+                & wanted
             )
             lora = LoraConfig(
                 r=config.lora_rank,
@@ -103,10 +187,7 @@ class ResNet18Encoder(nn.Module):
         net = torchvision.models.resnet18(weights=None, norm_layer=FrozenBatchNorm2d)
         source = _weights_source(config)
         if source is not None and load_weights:
-            if Path(source).exists():
-                state = torch.load(source, map_location="cpu", weights_only=True)
-            else:
-                state = torchvision.models.get_weight(f"ResNet18_Weights.{source}").get_state_dict(progress=False)
+            state = _load_resnet18_state(source)
             missing, unexpected = net.load_state_dict(state, strict=False)
             if [k for k in missing if not k.startswith("fc.")] or [k for k in unexpected if not k.startswith("fc.")]:
                 raise ValueError(f"ResNet-18 weights mismatch: missing={missing}, unexpected={unexpected}")

@@ -5,9 +5,10 @@ Pipeline per observation (one RGB-D frame):
   -> geometric seed features; RGB -> dense encoder (DINOv2 + LoRA or ResNet-18) -> 2D feature map whose
   reference 3D coordinates are the adaptively average-pooled point map; spatial aligner (M nearest
   references, inverse-distance weighting, concat, shared MLP, second sparse network) -> point tokens with
-  sparse positional encoding; decoder-only transformer with a readout token -> condition of a 1-D conv DDIM
-  diffusion head that denoises an action chunk (absolute camera-frame TCP xyz normalised by the workspace
-  box, rot6d, gripper width, per arm).
+  sparse positional encoding; decoder-only (cross-attention) transformer with a readout token -> condition of
+  a 1-D conv DDIM diffusion head that denoises an action chunk (absolute camera-frame TCP xyz normalised by the
+  action box, rot6d, gripper width, per arm). In training the scene and the targets are moved by one random
+  rigid motion per sample (point-cloud augmentation, `augmentation.py`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
 from .aligner import SpatialAligner
+from .augmentation import cloud_centres, draw_motions, transform_actions, transform_points
 from .configuration_rise2 import RISE2Config
 from .dataset_meta import read_camera_intrinsics
 from .dense import DenseEncoder
@@ -42,6 +44,19 @@ _LOADING_CHECKPOINT: contextvars.ContextVar[bool] = contextvars.ContextVar("rise
 _AUTO_MM_THRESHOLD = 20.0
 
 
+def _action_xyz_range(stats: dict[str, Any] | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(min xyz, max xyz) over all arms of the `action` statistics, or (None, None)."""
+    st = (stats or {}).get(ACTION) or {}
+    if "min" not in st or "max" not in st:
+        return None, None
+
+    def arr(v: Any) -> np.ndarray:
+        v = v.detach().cpu().numpy() if isinstance(v, Tensor) else np.asarray(v)
+        return v.astype(np.float64).reshape(-1, 10)[:, :3]
+
+    return arr(st["min"]).min(0), arr(st["max"]).max(0)
+
+
 def _stat_mean(stats: dict[str, Any] | None, key: str) -> float | None:
     if not stats or key not in stats or "mean" not in stats[key]:
         return None
@@ -53,28 +68,51 @@ def _stat_mean(stats: dict[str, Any] | None, key: str) -> float | None:
 class ReadoutTransformer(nn.Module):
     """Decoder-only (DETR-style post-norm) transformer over point tokens plus one readout token.
 
-    Point tokens attend to point tokens only; the readout token attends to all tokens. Positional encodings
-    are added to queries and keys in every block. Returns the final readout feature (B, d_model).
+    Point tokens attend to point tokens only; the readout token attends to all tokens. Returns the final
+    readout feature (B, d_model).
+
+    `kind="cross"` (the authors' layers): every block is cross-attention whose queries are the evolving
+    tokens (initially the point tokens and a zero readout token, no positional encoding) and whose keys and
+    values are the original tokens, the positional encoding added to the keys; a final LayerNorm; Xavier
+    initialisation. `kind="self"`: self-attention over the evolving tokens with the positional encoding on
+    queries and keys and no final LayerNorm (the plugin's earlier variant).
     """
 
-    def __init__(self, d_model: int, n_heads: int, n_layers: int, dim_ff: int, dropout: float) -> None:
+    def __init__(
+        self, d_model: int, n_heads: int, n_layers: int, dim_ff: int, dropout: float, kind: str = "cross"
+    ) -> None:
         super().__init__()
         self.n_heads = n_heads
+        self.kind = kind
         self.layers = nn.ModuleList([_Block(d_model, n_heads, dim_ff, dropout) for _ in range(n_layers)])
-        self.readout_pos = nn.Parameter(torch.randn(d_model) * 0.02)
+        if kind == "cross":
+            self.norm = nn.LayerNorm(d_model)
+            for p in self.layers.parameters():
+                if p.dim() > 1:
+                    nn.init.xavier_uniform_(p)
+            # an nn.Embedding(1, d) in the authors' code: N(0, 1), the scale of the sinusoidal encodings
+            self.readout_pos = nn.Parameter(torch.randn(d_model))
+        else:
+            self.norm = None
+            self.readout_pos = nn.Parameter(torch.randn(d_model) * 0.02)
 
     def forward(self, tokens: Tensor, pos: Tensor, pad: Tensor) -> Tensor:
         B, T, D = tokens.shape
         x = torch.cat([tokens, tokens.new_zeros(B, 1, D)], dim=1)
-        p = torch.cat([pos, self.readout_pos.view(1, 1, D).expand(B, 1, D)], dim=1)
+        p = torch.cat([pos.to(x.dtype), self.readout_pos.to(x.dtype).view(1, 1, D).expand(B, 1, D)], dim=1)
         L = T + 1
         key_pad = torch.cat([pad, torch.zeros(B, 1, dtype=torch.bool, device=pad.device)], dim=1)
         blocked = key_pad[:, None, :].expand(B, L, L).clone()
         blocked[:, :T, T] = True  # point tokens do not see the readout token
         eye = torch.eye(L, dtype=torch.bool, device=pad.device)
         blocked &= ~eye  # every query can see itself (keeps fully padded rows finite)
-        mask = torch.zeros(B, L, L, dtype=x.dtype, device=x.device).masked_fill(blocked, float("-inf"))
-        mask = mask.repeat_interleave(self.n_heads, dim=0)
+        # A boolean mask (True = blocked) has no dtype to disagree with autocast's bf16/fp16 activations.
+        mask = blocked.repeat_interleave(self.n_heads, dim=0)
+        if self.kind == "cross":
+            memory, keys = x, x + p  # fixed for all blocks
+            for layer in self.layers:
+                x = layer.attend(x, keys, memory, mask)
+            return self.norm(x[:, -1])
         for layer in self.layers:
             x = layer(x, p, mask)
         return x[:, -1]
@@ -91,8 +129,14 @@ class _Block(nn.Module):
         self.drop2 = nn.Dropout(dropout)
 
     def forward(self, x: Tensor, pos: Tensor, mask: Tensor) -> Tensor:
+        """Self-attention block: position on queries and keys, values the evolving tokens."""
         q = x + pos
-        x = self.norm1(x + self.drop1(self.attn(q, q, x, attn_mask=mask, need_weights=False)[0]))
+        return self.attend(q, q, x, mask, residual=x)
+
+    def attend(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor, residual: Tensor | None = None) -> Tensor:
+        """Post-norm attention (queries `q`, keys `k`, values `v`) + feed-forward; residual defaults to `q`."""
+        x = q if residual is None else residual
+        x = self.norm1(x + self.drop1(self.attn(q, k, v, attn_mask=mask, need_weights=False)[0]))
         return self.norm2(x + self.drop2(self.ff(x)))
 
 
@@ -128,7 +172,12 @@ class RISE2Model(nn.Module):
             backend=backend,
         )
         self.transformer = ReadoutTransformer(
-            config.d_model, config.n_heads, config.n_layers, config.dim_feedforward, config.dropout
+            config.d_model,
+            config.n_heads,
+            config.n_layers,
+            config.dim_feedforward,
+            config.dropout,
+            config.transformer_type,
         )
         self.action_dim = config.action_feature.shape[0]
         self.head = ConditionalUnet1D(
@@ -157,6 +206,8 @@ class RISE2Model(nn.Module):
         self.register_buffer("tr_hi", torch.tensor(thi, dtype=torch.float32), persistent=False)
         self.depth_scale = 1e-3 if config.depth_unit == "mm" else 1.0
         self.last_stats: dict[str, float] = {}
+        #: The last training batch's augmentation (R (B, 3, 3), t (B, 3), centre (B, 3)); None without one.
+        self.last_motion: tuple[Tensor, Tensor, Tensor] | None = None
 
     # ------------------------------------------------------------------ action normalisation
     def normalize_actions(self, a: Tensor) -> Tensor:
@@ -185,20 +236,63 @@ class RISE2Model(nn.Module):
         valid = torch.isfinite(depth_m) & (depth_m > 0)
         return pts, valid
 
-    def encode(self, rgb: Tensor, depth: Tensor) -> Tensor:
-        """Observation -> readout feature (B, d_model)."""
+    def observe(
+        self, depth: Tensor, actions: Tensor | None = None, augment: bool = False
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+        """Depth -> point map (B, h, w, 3), validity, crop mask, and the actions, augmented if `augment`.
+
+        With `augment`, one random rigid motion per sample (about the centre of its cropped cloud) moves the
+        whole point map (voxels and dense reference coordinates follow) and the action targets. The crop is
+        taken before the motion (as in the authors' code), so the cloud keeps its points.
+        """
+        # Geometry in float32 even under autocast (metric coordinates and rotations need the precision).
+        with torch.autocast(device_type=depth.device.type, enabled=False):
+            return self._observe(depth, actions, augment)
+
+    def _observe(
+        self, depth: Tensor, actions: Tensor | None, augment: bool
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
         cfg = self.config
-        B = rgb.shape[0]
         pts, valid = self.point_map(depth)
         lo, hi = cfg.workspace_bounds
-        coords, voxel_xyz, _ = voxelize(pts, crop_mask(pts, lo, hi, valid), cfg.voxel_size_m)
-        feats = 2 * (voxel_xyz - self.ws_lo) / (self.ws_hi - self.ws_lo) - 1
+        mask = crop_mask(pts, lo, hi, valid)
+        self.last_motion = None
+        if augment and actions is not None:
+            centre = cloud_centres(pts, mask)
+            R, t = draw_motions(
+                actions,
+                centre,
+                self.tr_lo,
+                self.tr_hi,
+                cfg.point_aug_translation_m,
+                cfg.point_aug_rotation_deg,
+                cfg.point_aug_max_tries,
+            )
+            pts = transform_points(pts, R, t, centre)
+            actions = transform_actions(actions.float(), R, t, centre).to(actions.dtype)
+            self.last_motion = (R, t, centre)
+        return pts, valid, mask, actions
+
+    def encode(self, rgb: Tensor, depth: Tensor) -> Tensor:
+        """Observation -> readout feature (B, d_model)."""
+        pts, valid, mask, _ = self.observe(depth)
+        return self.encode_points(rgb, pts, valid, mask)
+
+    def encode_points(self, rgb: Tensor, pts: Tensor, valid: Tensor, mask: Tensor) -> Tensor:
+        """Colour image + point map (see `observe`) -> readout feature (B, d_model)."""
+        cfg = self.config
+        B = rgb.shape[0]
+        # Geometry stays float32 under autocast: voxel keys, means and metric distances need the precision.
+        with torch.autocast(device_type=pts.device.type, enabled=False):
+            coords, voxel_xyz, _ = voxelize(pts.float(), mask, cfg.voxel_size_m)
+            feats = 2 * (voxel_xyz - self.ws_lo) / (self.ws_hi - self.ws_lo) - 1
         cloud = SparseTensor(feats=feats, stride=1, cache=CoordinateCache(coords, 1))
         seeds = self.sparse_encoder(cloud)
         seed_xyz = cell_means(cloud.cache, voxel_xyz, 1, seeds.stride)
         dense = self.dense_encoder(rgb)  # (B, C, h, w)
         h, w = dense.shape[-2:]
-        ref_xyz = pooled_point_map(pts, valid, (h, w))
+        with torch.autocast(device_type=pts.device.type, enabled=False):
+            ref_xyz = pooled_point_map(pts.float(), valid, (h, w))
         ref_feats = dense.flatten(2).transpose(1, 2)
         tokens, pos, pad = self.aligner(seeds, seed_xyz, ref_xyz, ref_feats, B)
         self.last_stats = {
@@ -209,15 +303,18 @@ class RISE2Model(nn.Module):
         return self.transformer(tokens, pos, pad)
 
     # ------------------------------------------------------------------ diffusion
-    def compute_loss(self, rgb: Tensor, depth: Tensor, actions: Tensor, valid: Tensor | None = None) -> Tensor:
-        """Per-sample denoising loss (B,)."""
-        cond = self.encode(rgb, depth)
-        x0 = self.normalize_actions(actions)
+    def compute_loss(
+        self, rgb: Tensor, depth: Tensor, actions: Tensor, valid: Tensor | None = None, augment: bool = False
+    ) -> Tensor:
+        """Per-sample denoising loss (B,); `augment`: point-cloud augmentation (training only)."""
+        pts, pvalid, mask, actions = self.observe(depth, actions, augment=augment)
+        cond = self.encode_points(rgb, pts, pvalid, mask)
+        x0 = self.normalize_actions(actions.float())
         noise = torch.randn_like(x0)
         t = torch.randint(0, self.schedule.num_train_timesteps, (x0.shape[0],), device=x0.device)
         pred = self.head(self.schedule.add_noise(x0, noise, t), t, cond)
         target = noise if self.config.prediction_type == "epsilon" else x0
-        return masked_mse(pred, target, valid)
+        return masked_mse(pred.float(), target, valid)  # the loss in float32 (AMP: bf16/fp16 activations)
 
     @torch.no_grad()
     def generate(self, rgb: Tensor, depth: Tensor, noise: Tensor | None = None) -> Tensor:
@@ -225,11 +322,12 @@ class RISE2Model(nn.Module):
         cond = self.encode(rgb, depth)
         B = cond.shape[0]
         x = noise if noise is not None else torch.randn(B, self.config.horizon, self.action_dim, device=cond.device)
-        x = x.to(device=cond.device, dtype=cond.dtype)
+        # The DDIM iterate stays float32 (under autocast only the head's layers run in bf16/fp16).
+        x = x.to(device=cond.device, dtype=torch.float32)
         n = self.config.num_inference_steps
         for t in self.schedule.timesteps(n):
             tt = torch.full((B,), t, device=cond.device, dtype=torch.long)
-            x = self.schedule.step(self.head(x, tt, cond), t, x, n)
+            x = self.schedule.step(self.head(x, tt, cond).float(), t, x, n)
         return self.unnormalize_actions(x)
 
 
@@ -310,6 +408,44 @@ class RISE2Policy(PreTrainedPolicy):
         if config.camera_width is None or config.camera_height is None:
             _, h, w = visual[config.depth_key].shape
             config.camera_width, config.camera_height = int(w), int(h)
+        RISE2Policy._resolve_action_range(config, stats)
+
+    @staticmethod
+    def _resolve_action_range(config: RISE2Config, stats: dict | None) -> None:
+        """Fix the translation normalisation box in the config (stored in the checkpoint).
+
+        "dataset" takes the min/max of the training actions' translations (all arms) from the statistics,
+        widened by the margin and, with point augmentation, by its translation bound. Warns when training
+        targets fall outside the box (DDIM clips to it, so they could not be predicted).
+        """
+        if config.action_translation_min is not None and config.action_translation_max is not None:
+            lo, hi = config.translation_bounds
+        else:
+            lo, hi = config.translation_bounds
+            amin, amax = _action_xyz_range(stats)
+            if config.resolved_action_range == "dataset":
+                if amin is None:
+                    logger.warning(
+                        "action_range='dataset' without action statistics: using the crop box widened by %.2f m",
+                        config.action_range_margin_m,
+                    )
+                else:
+                    aug = config.point_aug_translation_m if config.point_aug else (0.0, 0.0, 0.0)
+                    pad = [config.action_range_margin_m + a for a in aug]
+                    lo = tuple(float(v - p) for v, p in zip(amin, pad, strict=True))
+                    hi = tuple(float(v + p) for v, p in zip(amax, pad, strict=True))
+            config.action_translation_min = tuple(float(v) for v in lo)
+            config.action_translation_max = tuple(float(v) for v in hi)
+        amin, amax = _action_xyz_range(stats)
+        if amin is not None and (np.any(amin < np.asarray(lo)) or np.any(amax > np.asarray(hi))):
+            logger.warning(
+                "training actions span %s .. %s m, outside the normalisation box %s .. %s: those targets cannot "
+                "be predicted (use --policy.action_range=dataset or set action_translation_min/max)",
+                np.round(amin, 3).tolist(),
+                np.round(amax, 3).tolist(),
+                list(lo),
+                list(hi),
+            )
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path: str | Path, **kwargs: Any) -> RISE2Policy:  # type: ignore[override]
@@ -366,7 +502,8 @@ class RISE2Policy(PreTrainedPolicy):
         valid = None
         if self.config.do_mask_loss_for_padding and "action_is_pad" in batch:
             valid = ~batch["action_is_pad"]
-        per_sample = self.model.compute_loss(rgb, depth, batch[ACTION], valid)
+        augment = self.training and self.config.point_aug
+        per_sample = self.model.compute_loss(rgb, depth, batch[ACTION], valid, augment=augment)
         loss = per_sample.mean() if reduction == "mean" else per_sample
         info = {"loss": float(per_sample.mean().detach()), **self.model.last_stats}
         return loss, info

@@ -187,15 +187,17 @@ class TorchBackend:
     name = "torch"
 
     def conv(self, feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
-        if kmap.identity_offset is not None:
-            out = feats @ weight[kmap.identity_offset]
-        else:
-            out = feats.new_zeros(kmap.n_out, weight.shape[-1])
+        out = feats @ weight[kmap.identity_offset] if kmap.identity_offset is not None else None
         for i, pair in enumerate(kmap.pairs):
             if pair is None or i == kmap.identity_offset:
                 continue
             in_idx, out_idx = pair
-            out.index_add_(0, out_idx, feats.index_select(0, in_idx) @ weight[i])
+            prod = feats.index_select(0, in_idx) @ weight[i]
+            if out is None:  # the accumulator takes the products' dtype (bf16/fp16 under autocast)
+                out = prod.new_zeros(kmap.n_out, weight.shape[-1])
+            out.index_add_(0, out_idx, prod.to(out.dtype))
+        if out is None:
+            out = (feats[:0] @ weight[0]).new_zeros(kmap.n_out, weight.shape[-1])
         return out
 
 
@@ -224,17 +226,20 @@ class SpconvBackend(TorchBackend):
             indice_pairs[0, i, :n] = pair[0].int()
             indice_pairs[1, i, :n] = pair[1].int()
             counts[i] = n
-        filters = weight.permute(2, 0, 1).contiguous()  # (Cout, KV, Cin)
-        return ops.indice_conv(feats, filters, indice_pairs, counts.to(feats.device), kmap.n_out)
+        # spconv's custom op is not autocast-aware: under AMP (fp16/bf16) give it one dtype for both operands.
+        dt = torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else feats.dtype
+        filters = weight.permute(2, 0, 1).contiguous().to(dt)  # (Cout, KV, Cin)
+        return ops.indice_conv(feats.to(dt), filters, indice_pairs, counts.to(feats.device), kmap.n_out)
 
     def conv(self, feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
         if not feats.is_cuda:
             return super().conv(feats, weight, kmap)
         if not self._checked:
             self._checked = True
-            try:
-                ref = super().conv(feats.detach(), weight.detach(), kmap)
-                got = self._spconv_conv(feats.detach(), weight.detach(), kmap)
+            try:  # in float32 (outside autocast), so that the tolerance means the same under AMP
+                with torch.autocast("cuda", enabled=False):
+                    ref = super().conv(feats.detach().float(), weight.detach().float(), kmap)
+                    got = self._spconv_conv(feats.detach().float(), weight.detach().float(), kmap)
                 self._ok = torch.allclose(ref, got, rtol=1e-3, atol=1e-4)
             except Exception as e:  # noqa: BLE001 - any failure means: do not use spconv
                 logger.warning("spconv backend failed its self-check (%s); using the torch backend", e)

@@ -93,9 +93,10 @@ def test_dense_encoder_rebuilds_from_stored_architecture():
     torch.testing.assert_close(a(x), b(x))
 
 
-def test_transformer_masks():
+@pytest.mark.parametrize("kind", ["cross", "self"])
+def test_transformer_masks(kind: str):
     torch.manual_seed(0)
-    tr = ReadoutTransformer(16, 2, 2, 32, 0.0).eval()
+    tr = ReadoutTransformer(16, 2, 2, 32, 0.0, kind).eval()
     tokens, pos = torch.randn(2, 5, 16), torch.randn(2, 5, 16)
     pad = torch.tensor([[False] * 5, [False, False, True, True, True]])
     out = tr(tokens, pos, pad)

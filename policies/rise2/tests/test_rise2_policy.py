@@ -99,8 +99,10 @@ def test_forward_and_select_action_loop(synth_root: Path, synth_meta):
     chunk = original(obs)
     assert chunk.shape == (2, cfg.horizon, 20)
     xyz = chunk.view(2, cfg.horizon, 2, 10)[..., :3]
-    lo, hi = torch.tensor(cfg.workspace_bounds[0]), torch.tensor(cfg.workspace_bounds[1])
-    assert torch.all(xyz >= lo - 1e-4) and torch.all(xyz <= hi + 1e-4)  # clipped DDIM stays in the box
+    # clipped DDIM stays in the action normalisation box (resolved at construction, here the "airexo" one)
+    lo, hi = (torch.tensor(v) for v in policy.config.translation_bounds)
+    assert policy.config.translation_bounds == ((-0.9, -0.5, 0.45), (0.9, 0.65, 1.6))
+    assert torch.all(xyz >= lo - 1e-4) and torch.all(xyz <= hi + 1e-4)
 
     policy.predict_action_chunk = original
     policy.config.temporal_ensemble_coeff = 0.01
@@ -116,7 +118,8 @@ def test_tiny_policy_overfits_one_batch(synth_root: Path, synth_meta):
     from lerobot.policies.factory import make_policy
 
     torch.manual_seed(0)
-    cfg = tiny_config(dropout=0.0, color_jitter_prob=0.0, prediction_type="sample")
+    # No augmentation: the same batch must stay the same batch (the random rigid motions move its targets).
+    cfg = tiny_config(dropout=0.0, color_jitter_prob=0.0, prediction_type="sample", point_aug=False)
     policy = make_policy(cfg, ds_meta=synth_meta)
     batch = make_batch(synth_root, cfg.horizon, batch_size=2)
     opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3, weight_decay=0.0)
