@@ -480,18 +480,26 @@ def free_exo_ring(ring: np.ndarray, objects: np.ndarray, exo_silhouette: np.ndar
     toy it touches.
     """
     out = np.zeros(ring.shape, dtype=bool)
-    if not ring.any() or not objects.any():
+    box = bbox(ring, 1)
+    if box is None or not objects[box].any():
         return out
-    holes = ring & (depth_mm == 0)  # a stereo shadow on the object beside a link: the colour decides
-    front = objects
+    # on the ring's box, and each step only on the ring pixels beside the front (a few hundred)
+    r = np.ascontiguousarray(ring[box])
+    d = np.ascontiguousarray(depth_mm[box])
+    holes = r & (d == 0)  # a stereo shadow on the object beside a link: the colour decides
+    front = np.ascontiguousarray(objects[box])
+    freed = np.zeros(r.shape, dtype=bool)
     for _ in range(steps):
-        step = same_surface_neighbours(front, ring & ~out, depth_mm, tol_mm, tol_frac)
-        step |= holes & ~out & cv2.dilate(_as_u8(front), _CROSS).view(bool)
+        near = r & ~freed & cv2.dilate(_as_u8(front), _CROSS).view(bool)
+        if not near.any():
+            break
+        step = same_surface_neighbours(front, near, d, tol_mm, tol_frac) | (near & holes)
         if not step.any():
             break
-        out |= step
+        freed |= step
         front = step
-    if out.any():
+    if freed.any():
+        out[box] = freed
         out &= _closer_in_colour(rgb, out, objects, exo_silhouette, 2 * steps + 3)
     return out
 
