@@ -138,21 +138,27 @@ class RecordedInput:
     """
 
     def __init__(self, dataset_dir: Path) -> None:
+        self._dir = Path(dataset_dir)
+        self._spans: list[Any] | None = None  # read on first use: ground truth without stamps never needs it
+        self._episode: tuple[int, dict[int, int], np.ndarray] | None = None
+
+    def _open(self) -> list[Any]:
         from schemas.calibration import load_calibration
         from schemas.config import DatasetPaths, load_dataset_config
         from stages.ingest import robot_joint_lower_rad, scan_episodes
 
-        paths = DatasetPaths(Path(dataset_dir))
+        paths = DatasetPaths(self._dir)
         self._config = load_dataset_config(paths.dataset_yaml)
         self._calibration = load_calibration(paths.calibration_yaml)
         self._lower = robot_joint_lower_rad(self._config)
-        self._spans = [span for f in paths.recordings() for span in scan_episodes(f)]
-        self._episode: tuple[int, dict[int, int], np.ndarray] | None = None
+        return [span for f in paths.recordings() for span in scan_episodes(f)]
 
     def frame(self, episode: int, stamp_ns: int) -> np.ndarray | None:
         """The input colour frame (H, W, 3) uint8 of ``episode`` stamped ``stamp_ns``; None if not there."""
         from stages.ingest import ingest_episode
 
+        if self._spans is None:
+            self._spans = self._open()
         if episode >= len(self._spans):
             return None
         if self._episode is None or self._episode[0] != episode:
