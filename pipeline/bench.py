@@ -80,10 +80,12 @@ class BenchResult:
     peak_rss_mb: float
     stages: dict[str, float]
     details: dict[str, Any] = field(default_factory=dict)
+    worker_peak_rss_mb: float | None = None  # the largest worker's peak (None: no worker processes)
 
     def to_dict(self) -> dict[str, Any]:
         return {"end_to_end_fps": round(self.end_to_end_fps, 3), "floor_fps": round(self.floor_fps, 3),
-                "peak_rss_mb": round(self.peak_rss_mb, 1), "stages": {k: round(v, 3) for k, v in self.stages.items()},
+                "peak_rss_mb": round(self.peak_rss_mb, 1), "worker_peak_rss_mb": self.worker_peak_rss_mb,
+                "stages": {k: round(v, 3) for k, v in self.stages.items()},
                 "details": self.details}
 
     def text(self) -> str:
@@ -127,6 +129,8 @@ def bench(dataset: str | Path, *, workers: int | None = None, json_path: str | P
         floor_fps=floor_report.frames_out / floor["wall_s"],
         peak_rss_mb=full["peak_rss_mb"],
         stages=_stage_fps(full_report),
+        worker_peak_rss_mb=max((v for k, v in full_report.peak_rss_mb.items() if k.startswith("worker")),
+                               default=None),
         details={
             "dataset": str(Path(dataset).absolute()),
             "executor": description,
@@ -141,6 +145,7 @@ def bench(dataset: str | Path, *, workers: int | None = None, json_path: str | P
             "floor_frames_out": floor_report.frames_out,
             "floor_peak_rss_mb": round(floor["peak_rss_mb"], 1),
             "idle_rss_mb": round(full["idle_rss_mb"], 1),  # driver + warm workers before the run
+            "peak_rss_mb_per_process": full_report.peak_rss_mb,
             "floor_stages": {k: round(v, 3) for k, v in _stage_fps(floor_report).items()},
             "stage_seconds": {k: round(t.seconds, 3) for k, t in full_report.stages.items()},
         },

@@ -50,9 +50,20 @@ _HOST = re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:24] or "host"
 _TEMP_RE = re.compile(r"^\.(?P<name>.+)\.(?:tmp|old)-(?P<host>[A-Za-z0-9]+)-(?P<pid>\d+)-[0-9a-f]{8}$")
 
 
+TEST_HOLD_ONCE_ENV = "AIREXO_TEST_HOLD_ONCE"
+"""Tests only: with it set to a file's path, only the process that removes that file holds (one dask
+worker of several; no file: nobody holds), so a test arms the hold for exactly one task."""
+
+
 def hold_for_tests(point: str) -> None:
     """With ``$AIREXO_TEST_HOLD`` equal to ``point``: say so on stderr and sleep (a test kills us here)."""
     if os.environ.get(TEST_HOLD_ENV) == point:
+        once = os.environ.get(TEST_HOLD_ONCE_ENV)
+        if once:
+            try:
+                os.unlink(once)  # atomic: one process wins
+            except FileNotFoundError:
+                return
         print(f"{TEST_HOLD_ENV}: holding at {point} (pid {os.getpid()})", file=sys.stderr, flush=True)
         time.sleep(3600)
 
@@ -158,7 +169,16 @@ class StageCache:
         return {"root": self.root}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(state["root"])  # type: ignore[misc]
+        # Unpickled in a worker: the driver made the folder, so a missing one means this worker does not
+        # see it (a node without the shared filesystem, joined after the pre-flight check). Creating it
+        # here would put the stage outputs on that node's own disk, out of the driver's reach.
+        root = Path(state["root"])
+        if not root.is_dir():
+            from schemas.errors import InputError
+
+            raise InputError(f"a dask worker on {socket.gethostname()} cannot see the stage cache {root}; every "
+                             f"worker must see it at the same path as the driver (a shared filesystem)")
+        self.__init__(root)  # type: ignore[misc]
 
     def entry_dir(self, stage: str, key: str) -> Path:
         return self.root / stage / key[:2] / key

@@ -174,7 +174,7 @@ def _adapt(args: argparse.Namespace) -> int:
     )
     if args.workers is not None and args.workers < 0:
         raise InputError(f"expected 0 or more, got {args.workers}", key="--workers")
-    adapt(args.dataset, args.out, opts)
+    adapt(args.dataset, args.out, opts, log=sys.stderr)  # today's stderr (a default arg binds the import's)
     return 0
 
 

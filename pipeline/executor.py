@@ -8,6 +8,15 @@ or processes (for debugging and tests).
 Distributed runs need the workers to see the same paths as this process (the input dataset and
 the stage cache): with ``--scheduler`` on other machines, put both on a shared filesystem.
 
+Before any work, :meth:`DistributedExecutor.preflight` runs :func:`check_worker_paths` on every worker:
+a worker that does not see the dataset or the stage cache as this process does (another machine
+without the shared filesystem, a container without the mount) fails the run in one line naming
+the worker and the path. A worker lost mid-run (killed, out of memory, its node gone) is dask's to
+handle: the scheduler reruns its tasks elsewhere (a task whose worker died
+``distributed.scheduler.allowed-failures`` times, 3 by default, fails the run with one clear line).
+Tasks are not retried on exceptions (``retries=``): our failures are deterministic (bad input, a
+full disk) and would only fail again.
+
 A task that fails on bad input (``InputError``) or on the environment (disk full, read-only,
 permission) is reported once, as the CLI's one line: the worker's own "Compute Failed" log record
 with its traceback dump is dropped (:class:`QuietInputErrors`). Any other failure keeps that record.
@@ -15,10 +24,14 @@ with its traceback dump is dropped (:class:`QuietInputErrors`). Any other failur
 
 from __future__ import annotations
 
+import hashlib
+import importlib.util
 import logging
 import os
+import socket
 import warnings
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import dask
@@ -27,6 +40,7 @@ from dask.delayed import Delayed
 from distributed.diagnostics.plugin import WorkerPlugin
 
 from pipeline.dag import StageResult
+from schemas.errors import InputError
 
 OnResult = Callable[[StageResult], None]
 
@@ -64,6 +78,80 @@ class QuietInputErrors(WorkerPlugin):
             logger.addFilter(quiet_failed_task)
 
 
+CONNECT_TIMEOUT_S = 30.0
+WAIT_FOR_WORKERS_ENV = "AIREXO_WAIT_FOR_WORKERS_S"
+DEFAULT_WAIT_FOR_WORKERS_S = 300.0
+"""How long ``--scheduler`` waits for a first worker (batch jobs may start late); the env var overrides."""
+
+
+@dataclass(frozen=True)
+class PathCheck:
+    """What every worker must see as this process does: folders it writes (each with a probe file this
+    process wrote there, so a same-named folder on another machine does not pass) and files it reads
+    (with their sha256)."""
+
+    writable: dict[str, tuple[str, str]] = field(default_factory=dict)  # what -> (folder, probe file name)
+    readable: dict[str, tuple[str, str]] = field(default_factory=dict)  # what -> (file, sha256)
+    sized: tuple[tuple[str, str, int], ...] = ()  # (what, file, size): big inputs, not hashed again
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def check_worker_paths(check: PathCheck) -> list[str]:
+    """Run in a worker: the problems it has with ``check``'s paths, one phrase each (empty: all fine)."""
+    problems = []
+    for what, (path, sha) in check.readable.items():
+        try:
+            if _sha256(path) != sha:
+                problems.append(f"sees a different {what} at {path}")
+        except FileNotFoundError:
+            problems.append(f"cannot see the {what} {path} (no such file there)")
+        except OSError as exc:
+            problems.append(f"cannot read the {what} {path} ({exc.strerror or exc})")
+    for what, path, size in check.sized:
+        try:
+            if os.stat(path).st_size != size:
+                problems.append(f"sees a different {what} at {path}")
+        except FileNotFoundError:
+            problems.append(f"cannot see the {what} {path} (no such file there)")
+        except OSError as exc:
+            problems.append(f"cannot read the {what} {path} ({exc.strerror or exc})")
+    for what, (folder, probe) in check.writable.items():
+        if not os.path.isdir(folder):
+            problems.append(f"cannot see the {what} {folder} (no such folder there)")
+            continue
+        if not os.path.isfile(os.path.join(folder, probe)):
+            problems.append(f"sees another {what} at {folder} (not this run's: a folder of the same name on "
+                            f"another filesystem)")
+            continue
+        mine = os.path.join(folder, f"{probe}-{socket.gethostname()}-{os.getpid()}")
+        try:
+            with open(mine, "w") as f:
+                f.write("ok")
+            os.unlink(mine)
+        except OSError as exc:
+            problems.append(f"cannot write into the {what} {folder} ({exc.strerror or exc})")
+    return problems
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far (MB; Linux reports ru_maxrss in KiB)."""
+    import resource
+
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+
+
+def _has_bokeh() -> bool:
+    """Run on the scheduler: whether it can draw the dashboard."""
+    return importlib.util.find_spec("bokeh") is not None
+
+
 class Executor(Protocol):
     """Runs groups of delayed tasks (one group per episode) and reports each finished task."""
 
@@ -72,6 +160,10 @@ class Executor(Protocol):
     def run(self, groups: Sequence[Sequence[Delayed]], on_result: OnResult) -> None: ...
 
     def warm(self, fn: Callable[..., Any], *args: Any) -> None: ...
+
+    def preflight(self, check: PathCheck) -> None: ...
+
+    def peak_rss_mb(self) -> dict[str, float]: ...
 
     def close(self) -> None: ...
 
@@ -96,6 +188,13 @@ class SyncExecutor:
         """Run ``fn(*args)`` where the tasks will run (here)."""
         fn(*args)
 
+    def preflight(self, check: PathCheck) -> None:
+        """Nothing to check: the tasks run in this process."""
+
+    def peak_rss_mb(self) -> dict[str, float]:
+        """No other process: the driver's own peak is the run's."""
+        return {}
+
     def close(self) -> None:
         pass
 
@@ -113,11 +212,19 @@ class DistributedExecutor:
         from distributed import Client, LocalCluster
 
         self.cluster = None
+        self.address = address
         if address:
-            self.client = Client(address)
+            try:
+                self.client = Client(address, timeout=CONNECT_TIMEOUT_S)
+            except OSError as exc:  # unreachable, refused, timed out: the user's address or network
+                raise InputError(f"cannot reach the dask scheduler at {address} (--scheduler): "
+                                 f"{' '.join(str(exc).split())}") from None
             self.description = f"dask scheduler at {address}"
         else:
             n = workers or available_cores()
+            # The dashboard on loopback at a free port (never clashes with another run's); without bokeh
+            # (not a dependency of ours) its page says what to install.
+            dashboard = "127.0.0.1:0"
             # distributed configures its loggers at INFO on import; the cluster's start-up chatter
             # (scheduler address, nannies, workers registering) is not for the user's terminal.
             for name in ("distributed", "distributed.scheduler", "distributed.nanny", "distributed.core",
@@ -130,12 +237,56 @@ class DistributedExecutor:
                 # holds the default port it moves to a free one and warns: nothing for the user to do.
                 warnings.filterwarnings("ignore", message="Port .* is already in use", category=UserWarning)
                 self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                            dashboard_address=None, silence_logs=logging.WARNING)
+                                            dashboard_address=dashboard, silence_logs=logging.WARNING)
             self.client = Client(self.cluster)
             self.description = f"LocalCluster, {n} worker process{'es' if n != 1 else ''}"
             # The scheduler lives in this process and logs every client request at INFO.
             logging.getLogger("distributed").setLevel(logging.WARNING)
         self.client.register_plugin(QuietInputErrors())
+
+    @property
+    def dashboard_link(self) -> str | None:
+        """The scheduler's dashboard URL (with a note when bokeh is missing there), or None if it serves none."""
+        try:
+            if "dashboard" not in self.client.scheduler_info().get("services", {}):
+                return None
+            link = self.client.dashboard_link
+            if link and not self.client.run_on_scheduler(_has_bokeh):
+                link += " (needs bokeh>=3.1 where the scheduler runs)"
+            return link or None
+        except Exception:  # noqa: BLE001 - a link is a nicety; never fail a run over it
+            return None
+
+    def wait_for_workers(self, timeout_s: float | None = None) -> None:
+        """At least one worker (a scheduler of batch jobs may have none yet); InputError after ``timeout_s``."""
+        if timeout_s is None:
+            timeout_s = float(os.environ.get(WAIT_FOR_WORKERS_ENV, DEFAULT_WAIT_FOR_WORKERS_S))
+        try:
+            self.client.wait_for_workers(1, timeout=timeout_s)
+        except TimeoutError:
+            raise InputError(f"no dask worker joined the scheduler {self.address} (--scheduler) in {timeout_s:.0f} s; "
+                             f"start workers (`dask worker {self.address}`)") from None
+
+    def preflight(self, check: PathCheck) -> None:
+        """Run :func:`check_worker_paths` on every worker; one InputError naming each worker that fails."""
+        self.wait_for_workers()
+        results = self.client.run(check_worker_paths, check)
+        bad = [f"dask worker {addr} {'; '.join(problems)}" for addr, problems in sorted(results.items()) if problems]
+        if bad:
+            raise InputError("; ".join(bad) + ". Every worker must see the dataset and the stage cache at the "
+                             "same paths as this process (a shared filesystem; --cache-dir DIR on it)")
+
+    def peak_rss_mb(self) -> dict[str, float]:
+        """Peak RSS of every live worker (``worker <address>``) and of a scheduler in its own process.
+
+        A worker lost during the run is not in it (its memory went with it)."""
+        try:
+            out = {f"worker {addr}": mb for addr, mb in sorted(self.client.run(peak_rss_mb).items())}
+            if self.cluster is None:  # a LocalCluster's scheduler lives in this process (the driver's figure)
+                out["scheduler"] = self.client.run_on_scheduler(peak_rss_mb)
+            return out
+        except Exception:  # noqa: BLE001 - a figure for the report; never fail a finished run over it
+            return {}
 
     def run(self, groups: Sequence[Sequence[Delayed]], on_result: OnResult) -> None:
         from distributed import as_completed
@@ -143,10 +294,18 @@ class DistributedExecutor:
         flat = [task for group in groups for task in group]
         if not flat:
             return
+        from distributed import KilledWorker
+
         futures = self.client.compute(flat)
         try:
             for future in as_completed(futures):
-                on_result(future.result())  # re-raises a task's exception here
+                try:
+                    on_result(future.result())  # re-raises a task's exception here
+                except KilledWorker as exc:  # the scheduler gave up rerunning it: say so in words
+                    task = getattr(exc, "task", exc.args[0] if exc.args else "?")
+                    tries = getattr(exc, "allowed_failures", "several")
+                    raise RuntimeError(f"task {task} lost its dask worker {tries} times (out of memory? killed?); "
+                                       f"see the workers' logs") from None
         finally:
             pending = [f for f in futures if not f.done()]
             if pending:  # after an error: do not let the rest run on

@@ -54,6 +54,7 @@ class RunReport:
     stages: dict[str, StageTiming] = field(default_factory=dict)
     depth_px_beyond_range: int = 0
     qa: list[dict[str, Any]] = field(default_factory=list)  # per episode: QA video and contact sheet paths
+    peak_rss_mb: dict[str, float] = field(default_factory=dict)  # per process: driver, each worker (MB)
 
     @property
     def frames_in(self) -> int:
@@ -105,6 +106,7 @@ class RunReport:
                        for name, t in self.stages.items()},
             "episodes": [asdict(e) for e in self.episodes],
             "qa": self.qa,
+            "peak_rss_mb": self.peak_rss_mb,
         }
 
     def summary_lines(self) -> list[str]:
@@ -135,6 +137,8 @@ class RunReport:
         lines.append(f"executor: {self.executor}")
         if self.cache_dir:
             lines.append(f"cache: {self.cache_dir}")
+        if self.peak_rss_mb:
+            lines.append("peak RSS (MB): " + ", ".join(f"{k} {v:.0f}" for k, v in self.peak_rss_mb.items()))
         lines.append("")
         lines.append(f"{'stage':<18}{'computed':>9}{'cached':>8}{'seconds':>10}{'frames/s':>10}")
         for name, t in self.stages.items():

@@ -1,6 +1,7 @@
 """``adapt``: one dataset folder -> one LeRobot dataset, through the cached stage DAG.
 
-Order of work: validate inputs and OUT, hash the input files, scan recordings (tasks), build one
+Order of work: validate inputs and OUT, hash the input files, check that every dask worker sees the
+dataset and the stage cache (:func:`_preflight`), scan recordings (tasks), build one
 task chain per episode, run them on the executor and write each finished episode as soon as all
 episodes before it are written (the writer is sequential: LeRobot appends), then finalize, write
 the run report and rename the dataset into place.
@@ -49,7 +50,8 @@ from pipeline.dag import (
     code_digest,
     episode_sources,
 )
-from pipeline.executor import Executor, make_executor
+from pipeline.executor import Executor, PathCheck, make_executor, peak_rss_mb
+from pipeline.progress import WRITE, ProgressDisplay
 from pipeline.report import EpisodeRecord, RunReport, uncertain_summary
 from schemas.calibration import load_calibration
 from schemas.config import DatasetConfig, DatasetPaths, load_dataset_config
@@ -396,11 +398,12 @@ class EpisodeSink:
 
     def __init__(self, spec: PipelineSpec, graphs: Sequence[EpisodeGraph], cache: StageCache, report: RunReport,
                  root: Path, repo_id: str, config: DatasetConfig, encoder_threads: int | None,
-                 log: IO[str] | None, qa_dir: Path | None = None) -> None:
+                 log: IO[str] | None, qa_dir: Path | None = None, display: ProgressDisplay | None = None) -> None:
         self.spec, self.graphs, self.cache, self.report = spec, graphs, cache, report
         self.root, self.repo_id, self.config = root, repo_id, config
         self.encoder_threads = encoder_threads
-        self.log = log
+        # stage lines (and, on a terminal, the progress bar) go through the display
+        self.display = display or ProgressDisplay(log, [s.name for s in spec.stages] + [WRITE], bar=False)
         self.qa_dir = qa_dir
         self.done: dict[int, dict[str, StageResult]] = {g.source.index: {} for g in graphs}
         self.n_stages = len(spec.stages)
@@ -409,10 +412,14 @@ class EpisodeSink:
         self.intrinsics: Any = None
 
     def _print(self, text: str) -> None:
-        if self.log is not None:
-            print(text, file=self.log, flush=True)
+        self.display.line(text)
+
+    def _written(self, src: Any, frames: int, seconds: float) -> None:
+        """The writer's share of the progress: one episode written (or rejected: 0 s)."""
+        self.display.observe(StageResult(WRITE, src.index, src.label, "", False, seconds, {"frames": frames}))
 
     def on_result(self, res: StageResult) -> None:
+        self.display.observe(res)
         timing = self.report.stage(res.stage)
         if res.cached:
             timing.cached += 1
@@ -445,6 +452,7 @@ class EpisodeSink:
             rec.reasons = list(verdict.reasons)
             self._print(f"[{'write':<15} {src.index + 1:>3}/{len(self.graphs)}] {src.label}: rejected "
                         f"({'; '.join(rec.reasons)})")
+            self._written(src, 0, 0.0)
             return
         visual = self._value(graph, "visual")
         ep = episode_to_write(ingested, self._value(graph, "pose"), visual, verdict)
@@ -453,6 +461,7 @@ class EpisodeSink:
                            f"{MIN_EPISODE_FRAMES}"]
             self._print(f"[{'write':<15} {src.index + 1:>3}/{len(self.graphs)}] {src.label}: rejected "
                         f"({rec.reasons[0]})")
+            self._written(src, 0, 0.0)
             return
         if self.writer is None:
             self._open(ingested, ep.rgb.shape[1:3])
@@ -470,6 +479,7 @@ class EpisodeSink:
         timing.frames += written.frames
         self._print(f"[{'write':<15} {src.index + 1:>3}/{len(self.graphs)}] {src.label}: {written.frames} frames, "
                     f"{written.seconds:.2f} s -> episode {written.episode_index}")
+        self._written(src, written.frames, written.seconds)
         if visual is not None and visual.robot_mask is not None and len(visual.robot_mask) == ingested.n_frames:
             # how much the pasted robot changes between written frames (a learned refiner's flicker shows here)
             from fidelity.metrics import temporal_flicker
@@ -611,9 +621,14 @@ def _adapt_locked(dataset: Path, out: Path, opts: AdaptOptions, spec: PipelineSp
         report = RunReport(output=str(out), repo_id=repo_id, cache_dir=str(cache_dir) if opts.use_cache else None)
         own = executor is None
         ex = executor if executor is not None else make_executor(opts.workers, opts.scheduler)
+        display = ProgressDisplay(None if opts.quiet else log, [s.name for s in spec.stages] + [WRITE])
         try:
             report.executor = ex.description
-            _print(log, f"adapting {dataset} -> {out} ({ex.description})", opts.quiet)
+            display.line(f"adapting {dataset} -> {out} ({ex.description})")
+            link = getattr(ex, "dashboard_link", None)
+            if link:
+                display.line(f"dask dashboard: {link}")
+            _preflight(ex, cache_dir, paths, recordings, hashes)
             scan_results: dict[str, StageResult] = {}
 
             def on_scan(res: StageResult) -> None:
@@ -622,8 +637,8 @@ def _adapt_locked(dataset: Path, out: Path, opts: AdaptOptions, spec: PipelineSp
                 timing.cached += res.cached
                 timing.computed += not res.cached
                 timing.seconds += res.seconds
-                _print(log, f"[{SCAN:<15}] {res.label}: {res.summary.get('episodes', '?')} episode(s)"
-                       + (", cached" if res.cached else f", {res.seconds:.2f} s"), opts.quiet)
+                display.line(f"[{SCAN:<15}] {res.label}: {res.summary.get('episodes', '?')} episode(s)"
+                             + (", cached" if res.cached else f", {res.seconds:.2f} s"))
 
             scan_tasks = build_scan_graph(spec.scan, ctx, cache, recordings, hashes, SCAN in forced)
             ex.run([[task for _, task in scan_tasks]], on_scan)
@@ -634,9 +649,14 @@ def _adapt_locked(dataset: Path, out: Path, opts: AdaptOptions, spec: PipelineSp
             graphs = build_episode_graphs(spec, ctx, cache, sources, forced)
             root = staging / "dataset"
             sink = EpisodeSink(spec, graphs, cache, report, root, repo_id, config, opts.encoder_threads,
-                               None if opts.quiet else log, qa_dir=root / "qa" if opts.qa else None)
+                               None if opts.quiet else log, qa_dir=root / "qa" if opts.qa else None,
+                               display=display)
+            display.start(len(graphs))
             ex.run([g.tasks for g in graphs], sink.on_result)
+            measure = getattr(ex, "peak_rss_mb", None)  # while the workers are still there
+            report.peak_rss_mb = dict(measure()) if measure is not None else {}
         finally:
+            display.close()
             if own:
                 ex.close()
         if sink.writer is None:
@@ -655,6 +675,7 @@ def _adapt_locked(dataset: Path, out: Path, opts: AdaptOptions, spec: PipelineSp
         sink.writer.finalize(meta)
         report.stage("write").seconds += time.perf_counter() - t_fin
         report.wall_s = time.perf_counter() - t_start
+        report.peak_rss_mb = {"driver": peak_rss_mb(), **report.peak_rss_mb}
         report.write(root)
         _swap_into_place(root, out, staging, opts.overwrite)
     except BaseException:
@@ -668,6 +689,31 @@ def _adapt_locked(dataset: Path, out: Path, opts: AdaptOptions, spec: PipelineSp
         for line in report.summary_lines():
             _print(log, line, False)
     return report
+
+
+def _preflight(ex: Executor, cache_dir: Path, paths: DatasetPaths, recordings: Sequence[Path],
+               hashes: dict[Path, str]) -> None:
+    """Before any work: every worker sees the dataset and the stage cache as this process does.
+
+    The cache is what workers write (with ``--no-cache`` it lies in the staging folder beside OUT, so
+    OUT's folder is checked then); OUT itself is written by this process only. A probe file written
+    here proves a worker's folder is this one, not a same-named folder on its own disk.
+    """
+    check = getattr(ex, "preflight", None)
+    if check is None:  # an executor of a test, or one that runs here
+        return
+    probe = cache_dir / f".airexo-probe-{uuid.uuid4().hex[:8]}"
+    try:
+        probe.write_text("probe")
+    except OSError as exc:
+        raise _environment(exc, "write into the stage cache", cache_dir) from None
+    try:
+        check(PathCheck(writable={"stage cache": (str(cache_dir), probe.name)},
+                        readable={"dataset.yaml": (str(paths.dataset_yaml), hashes[paths.dataset_yaml])},
+                        sized=tuple(("recording", str(r), r.stat().st_size)
+                                    for r in [*recordings, *([paths.reference_mcap] if paths.reference_mcap else [])])))
+    finally:
+        probe.unlink(missing_ok=True)
 
 
 def _swap_into_place(root: Path, out: Path, staging: Path, overwrite: bool) -> None:
