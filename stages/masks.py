@@ -373,23 +373,48 @@ inpainter's ``still_frames``)."""
 def _closer_in_colour(rgb: np.ndarray, pixels: np.ndarray, region_a: np.ndarray, region_b: np.ndarray,
                       window_px: int) -> np.ndarray:
     """``pixels`` whose colour is nearer the mean colour of ``region_a`` than of ``region_b`` around
-    them (box window ``window_px`` wide). Works on the pixels' bounding box only."""
+    them (box window ``window_px`` wide). Works on the boxes of the pixels' clusters only (two grippers
+    far apart are two small boxes, not one spanning the image)."""
     out = np.zeros(pixels.shape, dtype=bool)
-    box = bbox(pixels, window_px)
+    for box, own in _cluster_boxes(pixels, window_px):
+        img = rgb[box].astype(np.float32)
+        k = (window_px, window_px)
+        means = []
+        for region in (region_a[box], region_b[box]):
+            w = region.astype(np.float32)
+            total = cv2.blur(img * w[..., None], k)
+            count = cv2.blur(w, k)[..., None]
+            means.append(np.where(count > 0, total / np.maximum(count, 1e-6), np.inf))
+        p = np.zeros(img.shape[:2], dtype=bool)
+        p[own] = pixels[box][own]  # this cluster's pixels only: another's window may be cut at the box edge
+        dist_a = np.sum((img - means[0]) ** 2, axis=-1)
+        dist_b = np.sum((img - means[1]) ** 2, axis=-1)
+        out[box] |= p & (dist_a < dist_b)
+    return out
+
+
+def _cluster_boxes(pixels: np.ndarray, pad: int
+                   ) -> list[tuple[tuple[slice, slice], tuple[slice, slice]]]:
+    """(box grown by ``pad``, the group's own rectangle within that box) for each group of ``pixels`` lying
+    more than ``2 * pad`` apart in rows or columns: the windows around each pixel are whole, far groups
+    cost nothing."""
+    box = bbox(pixels, 0)
     if box is None:
-        return out
-    img = rgb[box].astype(np.float32)
-    k = (window_px, window_px)
-    means = []
-    for region in (region_a[box], region_b[box]):
-        w = region.astype(np.float32)
-        total = cv2.blur(img * w[..., None], k)
-        count = cv2.blur(w, k)[..., None]
-        means.append(np.where(count > 0, total / np.maximum(count, 1e-6), np.inf))
-    p = pixels[box]
-    dist_a = np.sum((img - means[0]) ** 2, axis=-1)
-    dist_b = np.sum((img - means[1]) ** 2, axis=-1)
-    out[box] = p & (dist_a < dist_b)
+        return []
+    h, w = pixels.shape
+    out = []
+    sub = pixels[box]
+    cols = np.flatnonzero(sub.any(axis=0))
+    cuts = np.flatnonzero(np.diff(cols) > 2 * pad)
+    for c0, c1 in zip(np.r_[cols[0], cols[cuts + 1]], np.r_[cols[cuts], cols[-1]] + 1, strict=True):
+        rows = np.flatnonzero(sub[:, c0:c1].any(axis=1))
+        rcuts = np.flatnonzero(np.diff(rows) > 2 * pad)
+        for r0, r1 in zip(np.r_[rows[0], rows[rcuts + 1]], np.r_[rows[rcuts], rows[-1]] + 1, strict=True):
+            y0, y1 = box[0].start + int(r0), box[0].start + int(r1)
+            x0, x1 = box[1].start + int(c0), box[1].start + int(c1)
+            py0, px0 = max(0, y0 - pad), max(0, x0 - pad)
+            out.append(((slice(py0, min(h, y1 + pad)), slice(px0, min(w, x1 + pad))),
+                        (slice(y0 - py0, y1 - py0), slice(x0 - px0, x1 - px0))))
     return out
 
 

@@ -301,3 +301,30 @@ def test_close_gaps_fills_seams_not_wide_openings() -> None:
     two[2:10, 1:4] = True
     two[2:10, 6:9] = True  # two pixels apart: the widest seam it fills
     assert close_gaps(two)[3:9, 4:6].all()
+
+
+def test_closer_in_colour_equals_a_per_pixel_reference() -> None:
+    """Each pixel's window means by brute force (pixels kept away from the image border, whose handling
+    the box filter defines); far-apart groups are handled in their own boxes and must agree too."""
+    from stages.masks import _closer_in_colour
+
+    rng = np.random.default_rng(3)
+    h, w, win = 80, 160, 7
+    rgb = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    a = rng.random((h, w)) < 0.4
+    b = ~a & (rng.random((h, w)) < 0.6)
+    pixels = np.zeros((h, w), bool)
+    pixels[10:14, 10:15] = True
+    pixels[60:63, 140:146] = True  # far from the first group: a second box
+    pixels[12, 80] = True
+    got = _closer_in_colour(rgb, pixels, a, b, win)
+    r = win // 2
+    img = rgb.astype(np.float64)
+    expect = np.zeros((h, w), bool)
+    for y, x in zip(*np.nonzero(pixels), strict=True):
+        patch = img[y - r:y + r + 1, x - r:x + r + 1]
+        ma = patch[a[y - r:y + r + 1, x - r:x + r + 1]].mean(axis=0)
+        mb = patch[b[y - r:y + r + 1, x - r:x + r + 1]].mean(axis=0)
+        expect[y, x] = np.sum((img[y, x] - ma) ** 2) < np.sum((img[y, x] - mb) ** 2)
+    assert np.array_equal(got, expect)
+    assert 0 < expect.sum() < pixels.sum()  # both outcomes occur: the test can fail either way
