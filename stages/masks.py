@@ -88,7 +88,8 @@ class MaskConfig:
         times z^2 (mm, z in m) may be a held object in front of a finger; it is the object's when it
         continues a kept object's surface and looks like it (:func:`free_exo_ring`).
     close_gaps: fill seams up to two pixels wide and pinholes inside the human mask (not over kept
-        objects).
+        objects; the grip zone included: flying pixels inside a sleeve at the wrist), and enclosed holes of
+        up to ``max_hole_px`` pixels (missing depth inside a sleeve).
     """
 
     exo_dilate_px: int = 3
@@ -112,6 +113,7 @@ class MaskConfig:
     plate_tol: int = 24
     front_tol_per_m2: float = 10.0
     close_gaps: bool = True
+    max_hole_px: int = 64
 
 
 class PersonSegmenter(Protocol):
@@ -467,15 +469,25 @@ def same_surface_neighbours(region: np.ndarray, pixels: np.ndarray, depth_mm: np
     return out
 
 
-def close_gaps(mask: np.ndarray) -> np.ndarray:
-    """Pixels outside ``mask`` that a 3x3 closing adds: seams up to two pixels wide and pinholes inside it."""
+def close_gaps(mask: np.ndarray, max_hole_px: int = 0) -> np.ndarray:
+    """Pixels outside ``mask`` that a 3x3 closing adds (seams up to two pixels wide), plus every region of
+    at most ``max_hole_px`` pixels that ``mask`` encloses (a patch of missing depth inside a sleeve)."""
     box = bbox(mask, 2)
     out = np.zeros(mask.shape, dtype=bool)
     if box is None:
         return out
     m = _as_u8(np.ascontiguousarray(mask[box]))
     closed = cv2.morphologyEx(m, cv2.MORPH_CLOSE, _SQUARE, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    out[box] = (closed > m)
+    if max_hole_px > 0:
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(1 - closed, connectivity=4)
+        # the box is padded, so whatever is outside the mask's outline touches the box border
+        small = (stats[:, cv2.CC_STAT_AREA] <= max_hole_px)
+        small &= (stats[:, cv2.CC_STAT_LEFT] > 0) & (stats[:, cv2.CC_STAT_TOP] > 0)
+        small &= (stats[:, cv2.CC_STAT_LEFT] + stats[:, cv2.CC_STAT_WIDTH] < m.shape[1])
+        small &= (stats[:, cv2.CC_STAT_TOP] + stats[:, cv2.CC_STAT_HEIGHT] < m.shape[0])
+        if small[1:].any():
+            closed = closed | small[labels].astype(np.uint8)
+    out[box] = closed > m
     return out
 
 
@@ -771,10 +783,8 @@ class HumanMasker:
         if cfg.close_gaps:
             # a seam a pixel or two wide left between two human parts (the exoskeleton's edge and a
             # sleeve, a depth edge neither surface claimed) is the person too, unless it is a kept object's
-            seam = close_gaps(hands | exo) & ~objects
-            if protected is not None:
-                seam &= ~protected
-            hands |= seam
+            # (the grip zone included: a pinhole a flying pixel leaves inside a sleeve at the wrist)
+            hands |= close_gaps(hands | exo, cfg.max_hole_px) & ~objects
         uncertain &= ~hands
         human = hands | exo
         if still is not None and cfg.plate_tol > 0:

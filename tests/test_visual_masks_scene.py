@@ -328,3 +328,14 @@ def test_closer_in_colour_equals_a_per_pixel_reference() -> None:
         expect[y, x] = np.sum((img[y, x] - ma) ** 2) < np.sum((img[y, x] - mb) ** 2)
     assert np.array_equal(got, expect)
     assert 0 < expect.sum() < pixels.sum()  # both outcomes occur: the test can fail either way
+
+
+def test_close_gaps_fills_small_enclosed_holes_only() -> None:
+    mask = np.zeros((40, 60), bool)
+    mask[5:35, 5:55] = True
+    mask[10:16, 10:16] = False  # 36 px of missing depth inside a sleeve: filled
+    mask[10:22, 30:42] = False  # 144 px: an opening the person encloses (a held toy's window): left
+    added = close_gaps(mask, max_hole_px=64)
+    assert added[10:16, 10:16].all()
+    assert not added[11:21, 31:41].any()
+    assert not close_gaps(mask)[11:15, 11:15].any()  # without the option only seams close
