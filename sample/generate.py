@@ -572,6 +572,17 @@ class SampleGenerator:
             writer.close()
 
 
+
+def prepare_output(out: Path) -> Path:
+    """Make ``out/recordings`` and ``out/ground_truth``, removing a previous run's recordings and truth there
+    (nothing else); returns the ground-truth folder."""
+    (out / "recordings").mkdir(parents=True, exist_ok=True)
+    gt_dir = out / "ground_truth"
+    gt_dir.mkdir(exist_ok=True)
+    for stale in [*(out / "recordings").glob("*.mcap"), *gt_dir.glob("episode_*.npz")]:
+        stale.unlink()
+    return gt_dir
+
 def generate_sample(out_dir: str | Path, seed: int = 0, n_episodes: int | None = None, short: bool = False,
                     mode: Literal["recorded", "teleop"] = "recorded", ideal_encoders: bool = False,
                     hard: bool = False) -> SampleSummary:
@@ -595,11 +606,7 @@ def generate_sample(out_dir: str | Path, seed: int = 0, n_episodes: int | None =
     gen = SampleGenerator(seed, quantize_encoders=not ideal_encoders, hard=hard)
     files = plan_files(gen.scene, gen.fks, seed, n, short, hard=hard)
     gen.calibrate(files)
-    (out / "recordings").mkdir(parents=True, exist_ok=True)
-    gt_dir = out / "ground_truth"
-    gt_dir.mkdir(exist_ok=True)
-    for stale in [*(out / "recordings").glob("*.mcap"), *gt_dir.glob("episode_*.npz")]:
-        stale.unlink()
+    gt_dir = prepare_output(out)
 
     kind = "hard sample" if hard else "sample"
     write_yaml(out / "dataset.yaml", dataset_yaml(gen.arms),

@@ -33,6 +33,7 @@ from sample.generate import (
     SampleSummary,
     dataset_yaml,
     pipeline_calibration,
+    prepare_output,
 )
 from sample.io import write_yaml
 from sample.motion import plan_episode
@@ -137,11 +138,7 @@ def generate_reach_task(out_dir: str | Path, seed: int = 0, n_episodes: int = DE
         layouts.append(layout)
     gen.calibrate(files)
 
-    (out / "recordings").mkdir(parents=True, exist_ok=True)
-    gt_dir = out / "ground_truth"
-    gt_dir.mkdir(exist_ok=True)
-    for stale in [*(out / "recordings").glob("*.mcap"), *gt_dir.glob("episode_*.npz")]:
-        stale.unlink()
+    gt_dir = prepare_output(out)
     write_yaml(out / "dataset.yaml", dataset_yaml(gen.arms, task=REACH_TASK_TEXT),
                header=f"AirExo-2 reach task (python -m sample --reach, seed {seed}): synthetic, with ground truth.")
     write_yaml(out / "calibration.yaml", pipeline_calibration(gen.calibration).to_dict(),
