@@ -24,7 +24,6 @@ with its traceback dump is dropped (:class:`QuietInputErrors`). Any other failur
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import logging
 import os
@@ -39,6 +38,7 @@ from dask.callbacks import Callback
 from dask.delayed import Delayed
 from distributed.diagnostics.plugin import WorkerPlugin
 
+from pipeline.cache import sha256_file
 from pipeline.dag import StageResult
 from schemas.errors import InputError
 
@@ -95,20 +95,12 @@ class PathCheck:
     sized: tuple[tuple[str, str, int], ...] = ()  # (what, file, size): big inputs, not hashed again
 
 
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def check_worker_paths(check: PathCheck) -> list[str]:
     """Run in a worker: the problems it has with ``check``'s paths, one phrase each (empty: all fine)."""
     problems = []
     for what, (path, sha) in check.readable.items():
         try:
-            if _sha256(path) != sha:
+            if sha256_file(path) != sha:
                 problems.append(f"sees a different {what} at {path}")
         except FileNotFoundError:
             problems.append(f"cannot see the {what} {path} (no such file there)")
