@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -64,3 +67,28 @@ def make_batch(root: Path, horizon: int, batch_size: int = 4, start: int = 0) ->
     ds = LeRobotDataset("local/rise2_synth", root=root, delta_timestamps={"action": [i / 10 for i in range(horizon)]})
     items = [ds[start + i * 7] for i in range(batch_size)]
     return {k: torch.stack([it[k] for it in items]) for k, v in items[0].items() if isinstance(v, torch.Tensor)}
+
+
+def run_tiny_lerobot_train(dataset_root: Path, out_dir: Path, steps: int, *extra: str,
+                           timeout_s: float = 900) -> subprocess.CompletedProcess[str]:
+    """`lerobot-train --policy.type=rise2` with the TINY config on a CPU, offline, one thread, batch 2,
+    saving at the last step; ``extra`` overrides are appended. Returns the finished process (not checked)."""
+    cmd = [
+        str(Path(sys.executable).with_name("lerobot-train")),
+        "--policy.type=rise2",
+        "--dataset.repo_id=local/rise2_synth",
+        f"--dataset.root={dataset_root}",
+        "--policy.device=cpu",
+        "--env_eval_freq=0",
+        "--policy.push_to_hub=false",
+        f"--steps={steps}",
+        "--batch_size=2",
+        "--num_workers=0",
+        f"--save_freq={steps}",
+        "--log_freq=1",
+        f"--output_dir={out_dir}",
+        *tiny_cli_args(),
+        *extra,
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)

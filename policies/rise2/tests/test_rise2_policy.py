@@ -4,7 +4,6 @@ save/load."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from lerobot_policy_rise2.testing import make_batch, tiny_cli_args, tiny_config
+from lerobot_policy_rise2.testing import make_batch, run_tiny_lerobot_train, tiny_config
 
 
 @pytest.mark.slow
@@ -182,25 +181,7 @@ def test_save_load_roundtrip_identical_actions(tmp_path: Path, synth_root: Path,
 def test_lerobot_train_two_steps(tmp_path: Path, synth_root: Path):
     """`lerobot-train --policy.type=rise2` runs 2 steps, writes a checkpoint that loads and acts."""
     out_dir = tmp_path / "train"
-    exe = Path(sys.executable).with_name("lerobot-train")
-    cmd = [
-        str(exe),
-        "--policy.type=rise2",
-        "--dataset.repo_id=local/rise2_synth",
-        f"--dataset.root={synth_root}",
-        "--policy.device=cpu",
-        "--env_eval_freq=0",
-        "--policy.push_to_hub=false",
-        "--steps=2",
-        "--batch_size=2",
-        "--num_workers=0",
-        "--save_freq=2",
-        "--log_freq=1",
-        f"--output_dir={out_dir}",
-        *tiny_cli_args(),
-    ]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
+    res = run_tiny_lerobot_train(synth_root, out_dir, 2)
     assert res.returncode == 0, (res.stdout[-3000:], res.stderr[-5000:])
     ckpt = out_dir / "checkpoints" / "last" / "pretrained_model"
     assert (ckpt / "model.safetensors").exists() and (ckpt / "config.json").exists()

@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import json
-import os
 import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -16,7 +13,7 @@ import torch
 from torch import nn
 
 from lerobot_policy_rise2.configuration_rise2 import ACTION_RANGE_PRESETS, RISE2Config
-from lerobot_policy_rise2.testing import make_batch, tiny_cli_args, tiny_config
+from lerobot_policy_rise2.testing import make_batch, run_tiny_lerobot_train, tiny_config
 
 
 def _policy(synth_meta, **overrides):
@@ -246,25 +243,8 @@ def test_bf16_autocast_forward_backward(synth_root: Path, synth_meta):
 def test_lerobot_train_with_amp_on_cpu(tmp_path: Path, synth_root: Path):
     """`lerobot-train --policy.use_amp=true` on a CPU (bf16 autocast) trains a step and saves a checkpoint."""
     out_dir = tmp_path / "train"
-    cmd = [
-        str(Path(sys.executable).with_name("lerobot-train")),
-        "--policy.type=rise2",
-        "--dataset.repo_id=local/rise2_synth",
-        f"--dataset.root={synth_root}",
-        "--policy.device=cpu",
-        "--policy.use_amp=true",
-        "--env_eval_freq=0",
-        "--policy.push_to_hub=false",
-        "--steps=1",  # one optimiser step under autocast is the point; bf16 on a CPU is slow
-        "--batch_size=2",
-        "--num_workers=0",
-        "--save_freq=1",
-        "--log_freq=1",
-        f"--output_dir={out_dir}",
-        *tiny_cli_args(),
-    ]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
+    # one optimiser step under autocast is the point; bf16 on a CPU is slow
+    res = run_tiny_lerobot_train(synth_root, out_dir, 1, "--policy.use_amp=true")
     assert res.returncode == 0, (res.stdout[-3000:], res.stderr[-5000:])
     conf = json.loads((out_dir / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
     assert conf["use_amp"] is True
