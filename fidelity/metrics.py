@@ -351,7 +351,7 @@ class FidelityAccumulator:
                                 true_robot_mask, hidden_object_mask)
             if object_case is not None:
                 self._add_object(rgb, true_rgb, ycc, true_ycc, object_case, true_robot_mask, region, depth_mm,
-                                 true_depth_mm, None if input_rgb is None else codec_space(input_rgb, sigma))
+                                 true_depth_mm, input_rgb)
 
     def _add_human(self, rgb: np.ndarray, true_rgb: np.ndarray, ycc: np.ndarray, true_ycc: np.ndarray,
                    recorded_ycc: np.ndarray, human_case: np.ndarray, true_robot_mask: np.ndarray,
@@ -390,15 +390,16 @@ class FidelityAccumulator:
     def _add_object(self, rgb: np.ndarray, true_rgb: np.ndarray, ycc: np.ndarray, true_ycc: np.ndarray,
                     object_case: np.ndarray, true_robot_mask: np.ndarray, region: np.ndarray,
                     depth_mm: np.ndarray | None, true_depth_mm: np.ndarray,
-                    input_ycc: np.ndarray | None = None) -> None:
+                    input_rgb: np.ndarray | None = None) -> None:
         """Object metrics of one frame (``*_ycc`` as in :meth:`_add_human`; ``region``: the true human;
-        ``input_ycc``: the input frame's, for the passed-through test)."""
+        ``input_rgb``: the input frame, for the passed-through test; converted only when a pixel needs it)."""
         self.object_frames += 1
         in_object = object_case > 0
         # a true robot pixel in front of an object is the robot's to get right, not the object's
         pool = in_object & ~true_robot_mask
         codes = object_case[pool]
-        kept = _sq_dist_f(ycc[pool], true_ycc[pool]) <= OBJECT_KEPT_DIST**2
+        ycc_pool = ycc[pool]
+        kept = _sq_dist_f(ycc_pool, true_ycc[pool]) <= OBJECT_KEPT_DIST**2
         by_depth = np.zeros_like(kept)
         if depth_mm is not None and not kept.all():
             tol = object_depth_tol_mm(depth_mm, true_depth_mm, ~(region | true_robot_mask | in_object))
@@ -407,12 +408,12 @@ class FidelityAccumulator:
             # a hole (0) or no true surface (0) says nothing about the object: not kept by depth
             by_depth = ~kept & (a > 0) & (t > 0) & (np.abs(a - t) <= tol[pool])
         passed = np.zeros_like(kept)
-        if input_ycc is not None:
+        if input_rgb is not None:
             # only where the recording shows the object: behind a true human the input shows the human
             todo = ~(kept | by_depth) & ~region[pool]
             if todo.any():
-                sel = np.flatnonzero(pool.ravel())[todo]
-                passed[todo] = _sq_dist_f(ycc.reshape(-1, 3)[sel], input_ycc.reshape(-1, 3)[sel]) <= OBJECT_KEPT_DIST**2
+                input_ycc = codec_space(input_rgb, self.chroma_sigma_px)[pool]
+                passed[todo] = _sq_dist_f(ycc_pool[todo], input_ycc[todo]) <= OBJECT_KEPT_DIST**2
         self.object_px += _codes_bincount(codes)
         self.object_kept_px += _codes_bincount(codes[kept | by_depth | passed])
         self.object_kept_depth_px += _codes_bincount(codes[by_depth])
