@@ -23,6 +23,17 @@ import cv2
 import numpy as np
 
 from calibrate.refine import PlayFrame
+from recording.decode import (
+    MessageDecoder,
+    Where,
+    color_to_rgb,
+    compressed_to_rgb,
+    decode_camera_info,
+    decode_compressed,
+    decode_image,
+    decode_joint_state,
+)
+from recording.reader import McapRecording
 from schemas.calibration import Calibration, CameraIntrinsics
 from schemas.config import DatasetConfig
 from schemas.errors import InputError
@@ -33,17 +44,6 @@ from schemas.recording import (
     TOPIC_JOINTS,
     encoder_joint_names,
 )
-from stages._mcap_decode import (
-    MessageDecoder,
-    Where,
-    color_to_rgb,
-    compressed_to_rgb,
-    decode_camera_info,
-    decode_compressed,
-    decode_image,
-    decode_joint_state,
-)
-from stages._mcap_source import McapRecording
 
 MASK_EXO = 255
 MASK_BACKGROUND = 0

@@ -7,5 +7,5 @@
 - ``pipeline.executor``: synchronous, LocalCluster or an existing scheduler;
 - ``pipeline.run``: ``adapt()`` (atomic output, sequential in-order writing, run report);
 - ``pipeline.cli`` / ``python -m pipeline``: ``adapt``, ``push``, ``bench``;
-- ``pipeline.fakes``: synthetic episodes and stand-in stages for tests.
+- ``fixtures.fakes``: synthetic episodes and stand-in stages for tests.
 """

@@ -23,7 +23,7 @@ from pipeline.dag import EpisodeSource, PipelineSpec, RunContext, ScanSpec, Stag
 
 VISUAL_MODES = ("passthrough", "adapt")
 
-_INGEST_CODE = ("stages.ingest", "stages._mcap_source", "stages._mcap_decode", "schemas.recording",
+_INGEST_CODE = ("stages.ingest", "recording.reader", "recording.decode", "schemas.recording",
                 "kinematics.mapping")
 _POSE_CODE = ("stages.encoder_to_pose", "kinematics.chain", "kinematics.mapping", "kinematics.urdf")
 _VISUAL_CODE = ("stages.visual", "stages.masks", "stages.inpaint", "stages.overlay", "stages.refine",

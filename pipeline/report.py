@@ -21,7 +21,7 @@ class EpisodeRecord:
     kept: bool = False
     reasons: list[str] = field(default_factory=list)
     dataset_episode: int | None = None  # its episode_index in the output
-    robot_flicker: float | None = None  # grey levels: fidelity.metrics.temporal_flicker of the written robot
+    robot_flicker: float | None = None  # grey levels: pipeline.qa.temporal_flicker of the written robot
     camera_model: dict[str, Any] | None = None  # the recording camera as estimated (stages.camera_match)
     uncertain: dict[str, Any] | None = None  # kept foreground the masks were unsure of: see uncertain_summary
 

@@ -482,7 +482,7 @@ class EpisodeSink:
         self._written(src, written.frames, written.seconds)
         if visual is not None and visual.robot_mask is not None and len(visual.robot_mask) == ingested.n_frames:
             # how much the pasted robot changes between written frames (a learned refiner's flicker shows here)
-            from fidelity.metrics import temporal_flicker
+            from pipeline.qa import temporal_flicker
 
             kept = np.flatnonzero(verdict.frame_keep) if verdict is not None else None
             rec.robot_flicker = round(temporal_flicker(visual.rgb, visual.robot_mask, kept), 3)
@@ -496,7 +496,7 @@ class EpisodeSink:
 
     def _write_qa(self, episode_index: int, ingested: Any, visual: Any) -> None:
         """The episode's QA video and contact sheet (every ingested frame, before keyframe sampling)."""
-        from fidelity.qa import EpisodeQA
+        from pipeline.qa import EpisodeQA
 
         qa = EpisodeQA(self.qa_dir, f"episode_{episode_index:03d}", fps=self.report.fps or 10,
                        n_frames=visual.rgb.shape[0])

@@ -48,6 +48,21 @@ from typing import Any
 import numpy as np
 
 from kinematics.mapping import encoders_to_joints, wrap_to_range
+from recording.decode import (
+    MessageDecoder,
+    Where,
+    check_topic_type,
+    color_to_rgb,
+    compressed_to_rgb,
+    decode_camera_info,
+    decode_compressed,
+    decode_image,
+    decode_joint_state,
+    decode_string,
+    depth_to_mm,
+    stamp_ns,
+)
+from recording.reader import IndexedReadError, McapRecording, RawMessage
 from schemas.calibration import Calibration, CameraIntrinsics
 from schemas.config import DatasetConfig
 from schemas.episode import IngestedEpisode
@@ -69,21 +84,6 @@ from schemas.recording import (
     EpisodeSpan,
     encoder_joint_names,
 )
-from stages._mcap_decode import (
-    MessageDecoder,
-    Where,
-    check_topic_type,
-    color_to_rgb,
-    compressed_to_rgb,
-    decode_camera_info,
-    decode_compressed,
-    decode_image,
-    decode_joint_state,
-    decode_string,
-    depth_to_mm,
-    stamp_ns,
-)
-from stages._mcap_source import IndexedReadError, McapRecording, RawMessage
 
 log = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 
 The paper refines the render with a ControlNet-guided Stable Diffusion model trained on robot play
 data: :class:`ControlNetRefiner` (``refine: controlnet``, local weights, :mod:`render.diffusion`;
-trained with ``python -m controlnet train``). The default is a **classical harmonisation** that
+trained with ``python -m tools.controlnet train``). The default is a **classical harmonisation** that
 follows the camera, not a learned appearance:
 
 * *exposure*: the render's brightness is scaled with the scene's mean luminance relative to the
@@ -113,7 +113,7 @@ class ControlNetConfig:
     """Options of ``refine: controlnet`` (the ``controlnet:`` mapping of dataset.yaml's ``visual:``).
 
     base_model: local Stable Diffusion 1.5 folder in diffusers' layout; controlnet: local ControlNet
-    folder (``python -m controlnet train``'s ``controlnet/``). Relative paths in dataset.yaml are
+    folder (``python -m tools.controlnet train``'s ``controlnet/``). Relative paths in dataset.yaml are
     relative to it. steps / guidance_scale / scheduler: the paper's 50 DDPM steps at guidance 9.0.
     short_side: working resolution's short side in px (0 = as the ControlNet was trained, from its
     ``airexo_refine.json``, else the frame's own; -1 = the frame's own), aspect ratio kept and padded
@@ -149,7 +149,7 @@ class ControlNetConfig:
     def check_weights(self) -> None:
         """InputError naming the option (and the path) unless both weight folders are given and exist."""
         what = {"base_model": "a local Stable Diffusion 1.5 folder",
-                "controlnet": "a local ControlNet folder (python -m controlnet train writes one)"}
+                "controlnet": "a local ControlNet folder (python -m tools.controlnet train writes one)"}
         for key in self.WEIGHT_KEYS:
             folder = getattr(self, key)
             if not folder:

@@ -29,7 +29,7 @@ def short_sample(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     Built once per session (about a minute): the compare ordering and the end-to-end tests share it.
     """
     from pipeline.cli import main as pipeline_main
-    from sample.generate import generate_sample
+    from tools.sample.generate import generate_sample
 
     root = tmp_path_factory.mktemp("short_sample")
     paths = {"root": root, "recorded": root / "recorded", "teleop": root / "teleop"}

@@ -10,9 +10,9 @@ import pytest
 import yaml
 
 from calibrate.cli import main
-from calibrate.sample_session import write_calibration_session
-from sample.generate import generate_sample
 from schemas.calibration import load_calibration
+from tools.sample.calibration_session import write_calibration_session
+from tools.sample.generate import generate_sample
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from fixtures.calibrate_synthetic import make_case
 
 from calibrate.diffrender import soft_silhouette, tangent_plane_depth
 from calibrate.lm import (
@@ -24,7 +25,6 @@ from calibrate.lm import (
     _State,
 )
 from calibrate.refine import CalibrationScene, _level_obs
-from calibrate.synthetic import make_case
 
 H_STEP = 2e-4  # metres / radians
 

@@ -6,12 +6,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fixtures.calibrate_synthetic import make_case, perturb, read_with
 
 from calibrate.lm import LMOptions, refine_lm, signed_distance
 from calibrate.metrics import calibration_errors, render_differences, summarise_errors
 from calibrate.refine import CalibrationScene, Level, RefineOptions, refine
 from calibrate.session import read_mask, select_diverse, write_mask
-from calibrate.synthetic import make_case, perturb, read_with
 from schemas.errors import InputError
 
 

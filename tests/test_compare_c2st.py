@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from compare.c2st import c2st, fit_logistic, wilson_interval
+from tools.compare.c2st import c2st, fit_logistic, wilson_interval
 
 
 def _episodes(rng: np.random.Generator, n_ep: int, per_ep: int, d: int, offset_sd: float = 0.0,

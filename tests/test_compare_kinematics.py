@@ -7,8 +7,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from compare.distances import feature_distances
-from compare.kinematics import (
+from schemas.features import state_names
+from tools.compare.distances import feature_distances
+from tools.compare.kinematics import (
     action_consistency,
     derivatives,
     detect_layout,
@@ -17,8 +18,7 @@ from compare.kinematics import (
     ldlj,
     pair_arms,
 )
-from compare.loading import LoadedDataset
-from schemas.features import state_names
+from tools.compare.loading import LoadedDataset
 
 
 def _loaded(state: np.ndarray, episode: np.ndarray, names: list[str], fps: float = 10.0,

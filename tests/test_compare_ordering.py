@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from compare import compare_datasets
+from tools.compare import compare_datasets
 
 pytestmark = pytest.mark.slow  # ~1.5-2.5 min on a loaded 2-core machine: two samples, two conversions
 

@@ -5,12 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from fixtures.compare_synthetic import write_synthetic_dataset
 
-from compare import compare_datasets
-from compare.__main__ import main
-from compare.core import distinct_labels
-from compare.plots import side_caption
-from compare.synthetic import write_synthetic_dataset
+import tools.compare.core
+from tools.compare import compare_datasets
+from tools.compare.__main__ import main
+from tools.compare.core import distinct_labels
+from tools.compare.plots import side_caption
 
 
 def test_side_captions_never_double_the_side() -> None:
@@ -39,10 +40,9 @@ def test_identical_inputs_name_no_most_different_dimension(tmp_path: Path, capsy
     assert "No dimension differs: W1 = 0 in every dimension compared." in html
     assert "none (W1 = 0 in every dimension compared)" in html  # the summary line
     assert "A: A:" not in html and "B: B:" not in html
-    import compare.core
 
     # the command line prints the same result (not computed a second time: that is tested elsewhere)
-    monkeypatch.setattr(compare.core, "compare_datasets", lambda *a, **k: res)
+    monkeypatch.setattr(tools.compare.core, "compare_datasets", lambda *a, **k: res)
     capsys.readouterr()
     assert main([str(ds), str(ds), "--out", str(tmp_path / "cli")]) == 0
     printed = capsys.readouterr().out

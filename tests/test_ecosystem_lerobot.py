@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fixtures.fakes import fake_calibration, fake_ingested, fake_intrinsics, fake_pose
 
 from pipeline import lerobot_tools
-from pipeline.fakes import fake_calibration, fake_ingested, fake_intrinsics, fake_pose
 from schemas.features import INFO_CAMERA_K, INFO_T_CAMERA_BASE, KEY_DEPTH, KEY_RGB, KEY_STATE
 from stages.write import airexo_metadata, episode_to_write, write_dataset
 

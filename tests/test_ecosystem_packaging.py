@@ -44,7 +44,7 @@ def test_every_package_of_the_tree_is_in_the_wheel() -> None:
 
     tree = {p.name for p in ROOT.iterdir()
             if p.is_dir() and (p / "__init__.py").exists() and p.name not in NOT_PACKAGES}
-    assert {"pipeline", "stages", "controlnet"} <= tree
+    assert {"pipeline", "stages", "recording", "tools"} <= tree
     include = _pyproject()["tool"]["setuptools"]["packages"]["find"]["include"]
     found = find_packages(where=str(ROOT), include=include)
     assert {name.split(".")[0] for name in found} == tree

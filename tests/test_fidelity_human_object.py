@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fidelity.__main__ import _json_safe, format_table, with_targets_met
-from fidelity.evaluate import case_legends, evaluate_visual, frame_truth
-from fidelity.metrics import (
+from tools.fidelity.__main__ import _json_safe, format_table, with_targets_met
+from tools.fidelity.evaluate import case_legends, evaluate_visual, frame_truth
+from tools.fidelity.metrics import (
     HUMAN_DISTINCT_DIST,
     OBJECT_KEPT_DIST,
     TARGETS,
@@ -353,7 +353,7 @@ def test_case_legends_from_info_json(tmp_path: Path) -> None:
 
 
 def test_suite_layout_and_conversion(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import fidelity.suite as suite
+    import tools.fidelity.suite as suite
 
     calls: list[list[str]] = []
 
@@ -376,7 +376,7 @@ def test_suite_layout_and_conversion(tmp_path: Path, monkeypatch: pytest.MonkeyP
         (tmp_path / name / "dataset.yaml").write_text("task: t\n")
     (tmp_path / "conv_b" / "meta").mkdir(parents=True)
     (tmp_path / "conv_b" / "meta" / "info.json").write_text("{}")  # already converted
-    out = tmp_path / "fidelity.json"
+    out = tmp_path / "tools.fidelity.json"
     assert suite.main(["--scene", "default", str(tmp_path / "a"), str(tmp_path / "conv_a"),
                        "--scene", "hard", str(tmp_path / "b"), str(tmp_path / "conv_b"),
                        "--workers", "1", "--out", str(out)]) == 0
@@ -395,9 +395,9 @@ def test_suite_layout_and_conversion(tmp_path: Path, monkeypatch: pytest.MonkeyP
 @pytest.mark.slow
 def test_fidelity_cli_new_keys_on_written_dataset(tmp_path: Path) -> None:
     """Through the LeRobot writer and decoder: a half-removed human and a kept object measure as such."""
-    from fidelity.__main__ import main
     from schemas.calibration import Calibration, CameraIntrinsics
     from stages.write import WriteEpisode, airexo_metadata, write_dataset
+    from tools.fidelity.__main__ import main
 
     n, h, w = 3, 64, 96
     truth = np.zeros((n, h, w, 3), np.uint8)
@@ -429,7 +429,7 @@ def test_fidelity_cli_new_keys_on_written_dataset(tmp_path: Path) -> None:
     write_dataset(out, [ep], repo_id="local/t", fps=10, arms=["left"],
                   airexo_meta=airexo_metadata(intr, Calibration(arms={}, camera=intr), [],
                                               {"inputs": {}, "config": {}, "project_version": "test"}))
-    report = tmp_path / "fidelity.json"
+    report = tmp_path / "tools.fidelity.json"
     assert main([str(ds_dir), str(out), "--out", str(report)]) == 0
     res = json.loads(report.read_text())
     assert res["human_px"] == n * 32 * 64 and res["human_indistinct_px"] == 0

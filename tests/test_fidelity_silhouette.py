@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from fidelity.evaluate import visible_robot
-from fidelity.metrics import iou
+from tools.fidelity.evaluate import visible_robot
+from tools.fidelity.metrics import iou
 
 
 def test_visible_robot_with_camera_matched_depth_noise() -> None:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap_writers import (
+from fixtures.mcap_writers import (
     T0_NS,
     RecordingWriter,
     calibration,
@@ -18,10 +18,10 @@ from mcap_writers import (
     write_recording,
 )
 
+from recording.decode import ImageMsg, Where, depth_to_mm
 from schemas.calibration import Calibration, CameraIntrinsics
 from schemas.episode import IngestedEpisode
 from schemas.recording import TOPIC_COLOR, TOPIC_COLOR_COMPRESSED, EpisodeSpan, encoder_joint_names
-from stages._mcap_decode import ImageMsg, Where, depth_to_mm
 from stages.ingest import ingest_episode, scan_episodes
 
 MS = 1_000_000

@@ -6,8 +6,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fixtures.mcap_writers import (
+    T0_NS,
+    calibration,
+    config,
+    depth_pattern_mm,
+    lower_limits,
+    rgb_pattern,
+    write_recording,
+)
 from mcap.reader import make_reader
-from mcap_writers import T0_NS, calibration, config, depth_pattern_mm, lower_limits, rgb_pattern, write_recording
 
 from schemas.errors import InputError
 from schemas.recording import EpisodeSpan

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap_writers import T0_NS, calibration, config, lower_limits, rgb_pattern, write_recording
+from fixtures.mcap_writers import T0_NS, calibration, config, lower_limits, rgb_pattern, write_recording
 
 from schemas.errors import InputError
 from schemas.recording import TOPIC_COLOR, TOPIC_EPISODE, EpisodeSpan

@@ -7,8 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.writer import Writer as McapWriter
-from mcap_writers import (
+from fixtures.mcap_writers import (
     T0_NS,
     RecordingWriter,
     calibration,
@@ -19,6 +18,7 @@ from mcap_writers import (
     rgb_pattern,
     write_recording,
 )
+from mcap.writer import Writer as McapWriter
 
 from schemas.errors import InputError
 from schemas.recording import (

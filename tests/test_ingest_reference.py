@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fixtures.mcap_writers import RecordingWriter, depth_pattern_mm, intrinsics, rgb_pattern, write_recording
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
-from mcap_writers import RecordingWriter, depth_pattern_mm, intrinsics, rgb_pattern, write_recording
 
 from schemas.recording import (
     TOPIC_CAMERA_INFO,

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fixtures.fakes import fake_ingested, fake_spans
 
 from pipeline.cache import StageCache, digest, sha256_file
-from pipeline.fakes import fake_ingested, fake_spans
 from schemas.episode import FilterVerdict, VisualEpisode
 
 

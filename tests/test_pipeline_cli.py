@@ -8,9 +8,9 @@ from pathlib import Path
 from unittest import mock
 
 import pytest
+from fixtures.fakes import fake_calibration, fake_ingested, fake_pose, write_fake_dataset
 
 from pipeline.cli import EXIT_INPUT_ERROR, main
-from pipeline.fakes import fake_calibration, fake_ingested, fake_pose, write_fake_dataset
 from schemas.errors import InputError
 from stages.write import airexo_metadata, episode_to_write, write_dataset
 

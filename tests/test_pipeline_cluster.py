@@ -141,7 +141,7 @@ def cluster(cluster_procs: dict) -> dict:
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory: pytest.TempPathFactory, cluster_procs: dict) -> dict[str, Path]:
     """The short sample and its local (in-process) conversion (the cluster starts meanwhile)."""
-    from sample.generate import generate_sample
+    from tools.sample.generate import generate_sample
 
     root = tmp_path_factory.mktemp("cluster_sample")
     generate_sample(root / "recorded", seed=0, short=True)

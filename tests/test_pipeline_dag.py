@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 import yaml
+from fixtures.fakes import fake_calibration, fake_config, fake_pipeline, fake_spans, write_fake_dataset
 
 from pipeline.cache import StageCache
 from pipeline.dag import RunContext, build_episode_graphs, episode_sources, stage_key
-from pipeline.fakes import fake_calibration, fake_config, fake_pipeline, fake_spans, write_fake_dataset
 from pipeline.run import AdaptOptions, adapt, resolve_forced
 from schemas.errors import InputError
 

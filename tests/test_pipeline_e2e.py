@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from mcap_writers import T0_NS, calibration, depth_pattern_mm, rgb_pattern, write_recording
+from fixtures.mcap_writers import T0_NS, calibration, depth_pattern_mm, rgb_pattern, write_recording
 
 from pipeline.cache import sha256_file
 from schemas.calibration import save_calibration

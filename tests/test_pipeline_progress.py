@@ -10,9 +10,9 @@ import io
 from pathlib import Path
 
 import pytest
+from fixtures.fakes import fake_pipeline, write_fake_dataset
 
 from pipeline.dag import StageResult
-from pipeline.fakes import fake_pipeline, write_fake_dataset
 from pipeline.progress import ProgressDisplay, RunProgress, format_eta
 from pipeline.run import AdaptOptions, adapt
 

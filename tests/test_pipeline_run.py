@@ -7,9 +7,9 @@ import socket
 from pathlib import Path
 
 import pytest
+from fixtures.fakes import fake_pipeline, write_fake_dataset
 
 from pipeline.cache import sha256_file
-from pipeline.fakes import fake_pipeline, write_fake_dataset
 from pipeline.run import AdaptOptions, adapt
 from schemas.errors import InputError
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from fidelity.metrics import temporal_flicker
+from pipeline.qa import temporal_flicker
 from render import diffusion as dm
 from schemas.errors import InputError
 from stages.overlay import composite_visible
@@ -218,8 +218,8 @@ def test_missing_weights_name_the_path(tmp_path: Path, tiny_weights: dict[str, P
     with pytest.raises(InputError) as err:
         visual_config(cfg, [], root=tmp_path)
     assert str(tmp_path / "weights" / "sd15") in str(err.value)  # relative to dataset.yaml's folder
-    merged = visual_config(cfg, [f"controlnet.base_model={tiny_weights['base']}",
-                                 f"controlnet.controlnet={tiny_weights['controlnet']}"], root=tmp_path)
+    merged = visual_config(cfg, [f"tools.controlnet.base_model={tiny_weights['base']}",
+                                 f"tools.controlnet.controlnet={tiny_weights['controlnet']}"], root=tmp_path)
     assert merged["controlnet"]["base_model"] == str(tiny_weights["base"])
 
 
@@ -260,8 +260,8 @@ def test_one_training_step_lowers_the_loss_on_a_fixed_batch() -> None:
 
 
 def test_train_on_play_data_writes_loadable_checkpoints_and_resumes(tmp_path: Path) -> None:
-    from controlnet.train import TrainOptions, train_controlnet
-    from sample.play import generate_play
+    from tools.controlnet.train import TrainOptions, train_controlnet
+    from tools.sample.play import generate_play
 
     play = tmp_path / "play"
     generate_play(play, seed=0, short=True)
@@ -295,7 +295,7 @@ def test_train_on_play_data_writes_loadable_checkpoints_and_resumes(tmp_path: Pa
 
 
 def test_train_cli_reports_missing_base(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from controlnet.__main__ import main
+    from tools.controlnet.__main__ import main
 
     rc = main(["train", str(tmp_path), "--base", str(tmp_path / "no_sd"), "--out", str(tmp_path / "o")])
     assert rc == 2
@@ -351,15 +351,15 @@ def test_pipeline_adapt_with_controlnet_on_the_short_sample(
     """``pipeline adapt`` with ``refine=controlnet``: the generated robot replaces the classical one inside the
     true robot silhouette, the rest of the frame is the classical conversion's (up to video coding), a
     rerun is cached, and replaced weights invalidate the visual stage."""
-    from fidelity.evaluate import open_converted
     from pipeline.cli import main as pipeline_main
+    from tools.fidelity.evaluate import open_converted
 
     out = tmp_path / "cn"
     args = ["adapt", str(short_sample["recorded"]), str(out), "--workers", "0", "--no-qa", "--quiet", "--overwrite",
-            "--visual-set", "refine=controlnet", "--visual-set", f"controlnet.base_model={tiny_weights['base']}",
-            "--visual-set", f"controlnet.controlnet={tiny_weights['controlnet']}",
-            "--visual-set", "controlnet.steps=2", "--visual-set", "controlnet.short_side=96",
-            "--visual-set", "controlnet.batch_size=8"]
+            "--visual-set", "refine=controlnet", "--visual-set", f"tools.controlnet.base_model={tiny_weights['base']}",
+            "--visual-set", f"tools.controlnet.controlnet={tiny_weights['controlnet']}",
+            "--visual-set", "tools.controlnet.steps=2", "--visual-set", "tools.controlnet.short_side=96",
+            "--visual-set", "tools.controlnet.batch_size=8"]
     assert pipeline_main(args) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["stages"]["visual"]["computed"] == 2

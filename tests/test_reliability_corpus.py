@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from mcap_writers import T0_NS, calibration, write_recording
+from fixtures.mcap_writers import T0_NS, calibration, write_recording
 
 from pipeline.cli import EXIT_INPUT_ERROR, main
 from schemas.calibration import save_calibration
@@ -102,7 +102,7 @@ def truncate(ds: Path, tmp: Path) -> None:
 
 
 def nan_encoder(ds: Path, tmp: Path) -> None:
-    from mcap_writers import linear_encoders
+    from fixtures.mcap_writers import linear_encoders
 
     base = linear_encoders(1)
 
@@ -119,7 +119,7 @@ def nan_encoder(ds: Path, tmp: Path) -> None:
 
 def backwards(ds: Path, tmp: Path) -> None:
     """Joint message 30 carries a header stamp 30 ms before message 29's (logged in order)."""
-    from mcap_writers import RecordingWriter, depth_pattern_mm, intrinsics, rgb_pattern
+    from fixtures.mcap_writers import RecordingWriter, depth_pattern_mm, intrinsics, rgb_pattern
 
     from schemas.recording import encoder_joint_names
 

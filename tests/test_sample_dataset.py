@@ -19,7 +19,6 @@ from mcap_ros2.decoder import DecoderFactory
 from kinematics.chain import ArmKinematics
 from kinematics.descriptions import resolve_urdf
 from kinematics.mapping import encoders_to_gripper_width, encoders_to_joints
-from sample.generate import generate_sample
 from schemas.calibration import load_calibration
 from schemas.config import DatasetPaths, load_dataset_config
 from schemas.recording import (
@@ -31,6 +30,7 @@ from schemas.recording import (
     TOPIC_JOINTS,
     encoder_joint_names,
 )
+from tools.sample.generate import generate_sample
 
 pytestmark = pytest.mark.slow
 

@@ -8,11 +8,11 @@ import pytest
 from kinematics.chain import ArmKinematics
 from kinematics.descriptions import resolve_urdf
 from kinematics.mapping import encoders_to_gripper_width, encoders_to_joints
-from sample import encoders, timing
-from sample.generate import ARM_JOINTS, TCP_LINK, TCP_OFFSET_M, plan_files
-from sample.ik import FastArmFk, solve_ik
-from sample.motion import SEED_Q_RAD, plan_episode
-from sample.scene import build_scene
+from tools.sample import encoders, timing
+from tools.sample.generate import ARM_JOINTS, TCP_LINK, TCP_OFFSET_M, plan_files
+from tools.sample.ik import FastArmFk, solve_ik
+from tools.sample.motion import SEED_Q_RAD, plan_episode
+from tools.sample.scene import build_scene
 
 HALF_TICK = encoders.ENCODER_RESOLUTION_RAD / 2
 

@@ -1,4 +1,4 @@
-"""The hard sample (``python -m sample --hard``): every case present, per-pixel truth consistent, determinism.
+"""The hard sample (``python -m tools.sample --hard``): every case present, per-pixel truth consistent, determinism.
 
 One ``--hard --short`` sample (2 episodes) is generated per module. The default sample's recordings
 must not change with the hard cases: a one-episode default sample is hashed against the digests
@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 import pytest
 
-from sample import hard
-from sample.generate import generate_sample
+from tools.sample import hard
+from tools.sample.generate import generate_sample
 
 pytestmark = pytest.mark.slow
 
@@ -102,9 +102,9 @@ def test_border_hand_enters_from_border_unattached(truth: list[dict[str, np.ndar
 
 def test_geometry_hovers_and_rests() -> None:
     # the second person's arm stays above the table top; the pushed box's bottom face lies on it
-    from sample.generate import _RNG_HARD, _RNG_SCENE, _rng
-    from sample.scene import build_scene
-    from sample.shapes import transformed
+    from tools.sample.generate import _RNG_HARD, _RNG_SCENE, _rng
+    from tools.sample.scene import build_scene
+    from tools.sample.shapes import transformed
 
     scene = hard.with_pushed_object(build_scene(_rng(0, _RNG_SCENE)), _rng(0, _RNG_HARD))
     (verts, _), _ = hard.border_hand_mesh()
@@ -172,8 +172,8 @@ def test_hard_teleop_matches_robot_domain(tmp_path: Path, hard_dir: Path,
                                           truth: list[dict[str, np.ndarray]]) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from sample.teleop import TELEOP_REPO_ID
     from schemas.features import KEY_RGB
+    from tools.sample.teleop import TELEOP_REPO_ID
 
     out = tmp_path / "teleop"
     generate_sample(out, seed=0, n_episodes=1, short=True, mode="teleop", hard=True)

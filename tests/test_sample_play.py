@@ -18,14 +18,14 @@ import pytest
 
 from kinematics.chain import ArmKinematics
 from kinematics.descriptions import resolve_urdf
-from sample.generate import _RNG_SCENE, ARM_JOINTS, _rng
-from sample.play import PLAY_TASK, RECORDING_NAME, generate_play
-from sample.scene import build_scene
 from schemas.calibration import Calibration, load_calibration
 from schemas.config import DatasetConfig, DatasetPaths, load_dataset_config
 from schemas.episode import IngestedEpisode
 from stages.ingest import ingest_episode, read_reference, scan_episodes
 from stages.visual import EpisodeRenders
+from tools.sample.generate import _RNG_SCENE, ARM_JOINTS, _rng
+from tools.sample.play import PLAY_TASK, RECORDING_NAME, generate_play
+from tools.sample.scene import build_scene
 
 IN_MASK_MIN_LEVELS = 40.0
 """Our render vs the recorded robot: measured >= 98 levels per frame; a plain look would be ~3 (noise)."""

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sample.generate import generate_sample
-from sample.teleop import TELEOP_REPO_ID
 from schemas.features import KEY_DEPTH, KEY_JOINTS, KEY_RGB, KEY_STATE
+from tools.sample.generate import generate_sample
+from tools.sample.teleop import TELEOP_REPO_ID
 
 pytestmark = pytest.mark.slow
 

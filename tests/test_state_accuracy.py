@@ -21,7 +21,7 @@ def test_state_within_a_tenth_of_a_millimetre_with_ideal_encoders(tmp_path: Path
     import pyarrow.parquet as pq
 
     from pipeline.cli import main as pipeline_main
-    from sample.generate import generate_sample
+    from tools.sample.generate import generate_sample
 
     generate_sample(tmp_path / "rec", seed=0, n_episodes=1, short=True, ideal_encoders=True)
     out = tmp_path / "out"

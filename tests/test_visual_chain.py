@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from fidelity.metrics import FidelityAccumulator
 from stages.depth_adapt import ReferenceScene
 from stages.overlay import OverlayConfig
 from stages.visual import ExoFrame, Profile, RobotFrame, VisualConfig, adapt_visual
+from tools.fidelity.metrics import FidelityAccumulator
 
 N, H, W = 10, 48, 96
 FX = 100.0

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from fidelity.evaluate import align_monotone, visible_robot
-from fidelity.metrics import PSNR_CAP_DB, DepthErrorHistogram, FidelityAccumulator, iou, meets, psnr, ssim
+from tools.fidelity.evaluate import align_monotone, visible_robot
+from tools.fidelity.metrics import PSNR_CAP_DB, DepthErrorHistogram, FidelityAccumulator, iou, meets, psnr, ssim
 
 
 def test_psnr_known_value() -> None:

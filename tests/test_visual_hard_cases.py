@@ -1,4 +1,4 @@
-"""The image adaptor on the hard sample (``python -m sample --hard --short``), case by case, against its truth.
+"""The image adaptor on the hard sample (``python -m tools.sample --hard --short``), case by case, against its truth.
 
 Each case of the sample has a test that fails if that case's human pixels survive the mask, or its
 object is erased: a hand entering at the border with its exoskeleton out of frame, a torso and head
@@ -29,13 +29,13 @@ OBJECT_MASKED_MAX = {"toy": 0.05, "held": 0.3, "pushed": 0.01}
 @pytest.fixture(scope="module")
 def hard_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """The short hard sample, adapted in process: per episode the masks and the aligned truth."""
-    from fidelity.evaluate import align_monotone, ground_truth_files
-    from sample.generate import generate_sample
     from schemas.calibration import load_calibration
     from schemas.config import DatasetPaths, load_dataset_config
     from stages.depth_adapt import reference_scene
     from stages.ingest import ingest_episode, read_reference, robot_joint_lower_rad, scan_episodes
     from stages.visual import VisualConfig, visual_episode
+    from tools.fidelity.evaluate import align_monotone, ground_truth_files
+    from tools.sample.generate import generate_sample
 
     root = Path(tmp_path_factory.mktemp("hard_sample"))
     generate_sample(root, seed=0, short=True, hard=True)

@@ -1,4 +1,4 @@
-"""QA files: the MP4 has every frame, the contact sheet has the sampled rows (fidelity.qa)."""
+"""QA files: the MP4 has every frame, the contact sheet has the sampled rows (pipeline.qa)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import av
 import cv2
 import numpy as np
 
-from fidelity.qa import EpisodeQA, mask_panel
+from pipeline.qa import EpisodeQA, mask_panel
 
 
 def test_episode_qa_writes_video_and_sheet(tmp_path: Path) -> None:

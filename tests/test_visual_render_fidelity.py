@@ -57,8 +57,8 @@ def test_episode_renders_builtin_models() -> None:
 @pytest.mark.slow
 def test_fidelity_cli_on_written_dataset(tmp_path: Path) -> None:
     """A converted dataset equal to its ground truth (up to the colour codec) scores as such."""
-    from fidelity.__main__ import main
     from stages.write import WriteEpisode, airexo_metadata, write_dataset
+    from tools.fidelity.__main__ import main
 
     intr, T, q, g = _setup()
     r = EpisodeRenders(q, g, intr, {"left": T}, "builtin:rizon4", "builtin:airexo2", {"left": ARM_JOINTS})
@@ -94,7 +94,7 @@ def test_fidelity_cli_on_written_dataset(tmp_path: Path) -> None:
     write_dataset(out, [ep], repo_id="local/t", fps=10, arms=["left"],
                   airexo_meta=airexo_metadata(intr, cal, ["left"], {"inputs": {}, "config": {},
                                                                     "project_version": "test"}))
-    report = tmp_path / "fidelity.json"
+    report = tmp_path / "tools.fidelity.json"
     assert main([str(ds_dir), str(out), "--out", str(report)]) == 0
     res = json.loads(report.read_text())
     assert res["frames"] == N

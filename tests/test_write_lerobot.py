@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fixtures.fakes import fake_calibration, fake_ingested, fake_pose
 
-from pipeline.fakes import fake_calibration, fake_ingested, fake_pose
 from schemas.episode import FilterVerdict, VisualEpisode
 from schemas.features import KEY_ACTION, KEY_DEPTH, KEY_JOINTS, KEY_RGB, KEY_STATE
 from stages.write import (

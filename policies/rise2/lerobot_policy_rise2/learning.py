@@ -1,6 +1,6 @@
 """Proof that RISE-2 learns: the reach task, RISE-2 vs LeRobot's Diffusion Policy vs holding the pose.
 
-`make rise2-learning` writes the reach task (`python -m sample --reach`: each arm grasps and lifts a toy
+`make rise2-learning` writes the reach task (`python -m tools.sample --reach`: each arm grasps and lifts a toy
 whose 3-D position is drawn per episode), converts it with `python -m pipeline adapt`, then runs this module:
 both policies are trained by `lerobot-train` with the same step budget, batch size and seed on the first
 episodes (`compare_baselines.cmd_run`, CPU-sized `light` preset) and evaluated on the held-out last

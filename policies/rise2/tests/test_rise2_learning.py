@@ -34,7 +34,7 @@ def test_summary_target(r2: float, met: bool):
 @pytest.mark.slow
 def test_reach_task_grasp_follows_the_toy(tmp_path: Path):
     """Two episodes: the toys stand at different 3-D positions and each arm's TCP goes to its toy's grasp point."""
-    from sample.reach_task import generate_reach_task
+    from tools.sample.reach_task import generate_reach_task
 
     out = tmp_path / "reach"
     summary = generate_reach_task(out, seed=3, n_episodes=2)

@@ -1,5 +1,0 @@
-"""ControlNet refiner tooling: training pairs from robot play data, training, a tiny random base model.
-
-``python -m controlnet train PLAY... --base SD15_DIR --out OUT`` (``make train-controlnet``) and
-``python -m controlnet tiny-base OUT`` (random SD-shaped models for CPU demos and tests).
-"""

@@ -1,5 +1,0 @@
-"""The embedded sample: a synthetic AirExo-2 session (contract dataset folder) with its ground truth.
-
-``python -m sample --out DIR [--seed 0] [--episodes 3] [--short] [--mode recorded|teleop]``;
-see :func:`sample.generate.generate_sample`.
-"""
