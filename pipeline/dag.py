@@ -148,7 +148,11 @@ _code_digests: dict[tuple[str, ...], str] = {}
 
 
 def code_digest(modules: Sequence[str]) -> str:
-    """sha256 over the source files of ``modules`` (a module that cannot be found counts as absent)."""
+    """sha256 over the source files of ``modules`` (a module that cannot be found counts as absent).
+
+    A package counts with every ``.py`` file under its folder (sorted by relative path), so a stage
+    that is a package (``stages.ingest``) re-runs when any of its files changes.
+    """
     key = tuple(modules)
     if key not in _code_digests:
         h = hashlib.sha256()
@@ -159,7 +163,14 @@ def code_digest(modules: Sequence[str]) -> str:
             except (ImportError, ValueError):
                 spec = None
             origin = getattr(spec, "origin", None)
-            if origin and Path(origin).is_file():
+            if not (origin and Path(origin).is_file()):
+                continue
+            if spec.submodule_search_locations:  # a package: all of its source files
+                folder = Path(origin).parent
+                for f in sorted(folder.rglob("*.py"), key=lambda f: f.relative_to(folder).as_posix()):
+                    h.update(f.relative_to(folder).as_posix().encode())
+                    h.update(f.read_bytes())
+            else:
                 h.update(Path(origin).read_bytes())
         _code_digests[key] = h.hexdigest()
     return _code_digests[key]

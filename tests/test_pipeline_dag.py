@@ -159,3 +159,26 @@ def test_connects_to_a_running_scheduler(dataset: Path, tmp_path: Path) -> None:
                        spec=fake_pipeline(), log=None)
     assert report.executor == f"dask scheduler at {cluster.scheduler_address}"
     assert report.frames_out == 14
+
+
+def test_code_digest_of_a_package_follows_every_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A stage that is a package re-runs when any of its files changes, not only ``__init__.py``."""
+    import importlib
+
+    from pipeline import dag
+
+    pkg = tmp_path / "digest_probe_pkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "sub" / "rules.py").write_text("LIMIT = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    importlib.invalidate_caches()
+    monkeypatch.setattr(dag, "_code_digests", {})
+    before = dag.code_digest(("digest_probe_pkg",))
+    (pkg / "sub" / "rules.py").write_text("LIMIT = 2\n")
+    monkeypatch.setattr(dag, "_code_digests", {})
+    assert dag.code_digest(("digest_probe_pkg",)) != before
+    (pkg / "sub" / "rules.py").write_text("LIMIT = 1\n")
+    monkeypatch.setattr(dag, "_code_digests", {})
+    assert dag.code_digest(("digest_probe_pkg",)) == before  # content, not file times
