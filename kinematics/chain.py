@@ -12,13 +12,14 @@ Frames: ``T_base_x`` maps points in frame x into the URDF root link frame ("base
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import pytorch_kinematics as pk
 import torch
 
+from kinematics.descriptions import resolve_urdf
 from kinematics.urdf import UrdfJoint, UrdfModel, load_urdf
 from schemas.errors import InputError
 
@@ -249,3 +250,11 @@ class ArmKinematics:
             width = None if gripper_width_m is None else torch.from_numpy(np.array(gripper_width_m, np.float64))
             poses = self.link_poses_torch(torch.from_numpy(np.array(q_rad, dtype=np.float64)), width)
         return {name: T.numpy() for name, T in poses.items()}
+
+
+def arm_joint_lower_rad(urdf_spec: str | Path, arm_joints: Mapping[str, Sequence[str]]) -> dict[str, np.ndarray]:
+    """Each arm's lower joint limits (7,) from a URDF (``builtin:<name>`` or a path), for ``arm_joints``
+    (arm -> its joint names in encoder order): the ``joint_lower_rad`` that ``stages.ingest.ingest_episode``
+    takes (the start of each joint's wrap-around range)."""
+    urdf = resolve_urdf(urdf_spec)
+    return {arm: ArmKinematics(urdf, list(joints)).joint_lower_rad for arm, joints in arm_joints.items()}

@@ -26,8 +26,9 @@ from typing import Any
 import psutil
 
 from pipeline.executor import make_executor
-from pipeline.registry import default_pipeline, floor_pipeline, warm_up
+from pipeline.registry import default_pipeline, floor_pipeline
 from pipeline.report import RunReport
+from pipeline.resources import warm_up
 from pipeline.run import AdaptOptions, adapt
 
 

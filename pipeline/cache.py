@@ -38,6 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from schemas.digest import sha256_file
+
 VALUE_FILE = "value.json"
 SUMMARY_FILE = "summary.json"
 HASHES_FILE = "file_hashes.json"
@@ -143,15 +145,6 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, (set, frozenset)):
         return sorted(obj)
     raise TypeError(f"cannot fingerprint {type(obj).__name__}")
-
-
-def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
-    """sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 class StageCache:

@@ -9,21 +9,18 @@ shows the traceback instead. Anything else is a bug and keeps its traceback (exi
 from __future__ import annotations
 
 import argparse
-import contextlib
 import errno
-import importlib.metadata
 import logging
 import os
-import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from pipeline.version import project_version
 from schemas.errors import InputError
 
 PROG = "airexo-adapt"
-PROJECT = "airexo-adapt"
 EXIT_INPUT_ERROR = 2
 EXIT_INTERRUPTED = 130
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
@@ -53,24 +50,6 @@ def environment_message(exc: OSError) -> str:
     reason = exc.strerror or str(exc).splitlines()[0]
     where = exc.filename
     return f"{where}: {reason}" if where else reason
-
-
-def project_version() -> str:
-    """Package version, plus the git commit when running from a checkout (read-only git call)."""
-    try:
-        version = importlib.metadata.version(PROJECT)
-    except importlib.metadata.PackageNotFoundError:
-        version = "unknown"
-    repo = Path(__file__).resolve().parents[1]
-    if (repo / ".git").exists():
-        with contextlib.suppress(OSError, subprocess.SubprocessError):
-            commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                    text=True, timeout=5, check=True).stdout.strip()
-            dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
-                                   capture_output=True, text=True, timeout=5).stdout.strip()
-            if commit:
-                version += f"+g{commit}" + (".dirty" if dirty else "")
-    return version
 
 
 class _VersionAction(argparse.Action):

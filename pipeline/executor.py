@@ -38,8 +38,8 @@ from dask.callbacks import Callback
 from dask.delayed import Delayed
 from distributed.diagnostics.plugin import WorkerPlugin
 
-from pipeline.cache import sha256_file
 from pipeline.dag import StageResult
+from schemas.digest import sha256_file
 from schemas.errors import InputError
 
 OnResult = Callable[[StageResult], None]

@@ -18,67 +18,29 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.cache import sha256_file
 from pipeline.dag import EpisodeSource, PipelineSpec, RunContext, ScanSpec, StageSpec
+from pipeline.resources import (
+    arm_kinematics,
+    controlnet_models,
+    exo_kinematics,
+    link_kinematics,
+    reference_scene,
+    render_models,
+)
+from schemas.digest import sha256_file
 
 VISUAL_MODES = ("passthrough", "adapt")
 
 _INGEST_CODE = ("stages.ingest", "recording.reader", "recording.decode", "schemas.recording",
-                "kinematics.mapping")
+                "kinematics.mapping", "kinematics.chain", "kinematics.urdf")
 _POSE_CODE = ("stages.encoder_to_pose", "kinematics.chain", "kinematics.mapping", "kinematics.urdf")
+# the visual adapter asks encoder_to_pose for the link poses it renders from (in process, not cached)
 _VISUAL_CODE = ("stages.visual", "stages.masks", "stages.inpaint", "stages.overlay", "stages.refine",
-                "stages.depth_adapt", "stages.camera_match", "render.renderer", "render.urdf_visuals",
-                "render.diffusion", "kinematics.chain")
+                "stages.depth_adapt", "stages.camera_match", "stages.encoder_to_pose", "render.renderer",
+                "render.urdf_visuals", "render.diffusion", "kinematics.chain", "kinematics.urdf")
 
 
-# ── per-process resources (built once per worker, not per episode) ──
-
-_arm_cache: dict[Any, Any] = {}
-_reference_cache: dict[Any, Any] = {}
-
-
-def arm_kinematics(ctx: RunContext) -> dict[str, Any]:
-    """One ``ArmKinematics`` per arm of the robot URDF (the chain is expensive to build)."""
-    from kinematics.chain import ArmKinematics
-    from kinematics.descriptions import resolve_urdf
-
-    cfg = ctx.config
-    key = (cfg.robot_urdf, tuple((a, s.joints, s.tcp_link, s.tcp_offset_m) for a, s in cfg.arms.items()))
-    if key not in _arm_cache:
-        urdf = resolve_urdf(cfg.robot_urdf)
-        _arm_cache[key] = {arm: ArmKinematics(urdf, list(spec.joints), tcp_link=spec.tcp_link,
-                                              tcp_offset_m=spec.tcp_offset_m)
-                           for arm, spec in cfg.arms.items()}
-    return _arm_cache[key]
-
-
-def reference_scene(ctx: RunContext) -> Any:
-    """The empty-workspace reference (``reference.mcap``) for the depth adaptor, or None."""
-    path = ctx.dataset_root / "reference.mcap"
-    if not path.is_file():
-        return None
-    if path not in _reference_cache:
-        from stages.depth_adapt import reference_scene as build
-        from stages.ingest import read_reference
-
-        depth_mm, rgb = read_reference(path, with_color=True, salvage=ctx.salvage)
-        _reference_cache[path] = build(depth_mm, rgb)
-    return _reference_cache[path]
-
-
-def warm_up(dataset_root: str) -> None:
-    """Import the stage modules and build the arm kinematics in this process (the benchmark's warm-up)."""
-    import stages.encoder_to_pose  # noqa: F401
-    import stages.filter  # noqa: F401
-    import stages.ingest  # noqa: F401
-    from schemas.calibration import load_calibration
-    from schemas.config import DatasetPaths, load_dataset_config
-
-    paths = DatasetPaths(Path(dataset_root))
-    ctx = RunContext(dataset_root=paths.root, config=load_dataset_config(paths.dataset_yaml),
-                     calibration=load_calibration(paths.calibration_yaml))
-    arm_kinematics(ctx)
-
+# per-process resources (arm kinematics, renderers, the reference, diffusion models): pipeline.resources
 
 # ── fingerprints ────────────────────────────────────────────────────
 
@@ -181,16 +143,44 @@ def passthrough_stage(ctx: RunContext, source: EpisodeSource, ingested: Any) -> 
     return passthrough(ingested)
 
 
+def adapt_ingested(ctx: RunContext, ingested: Any, visual: Any = None, reference: Any = None,
+                   frame_keep: np.ndarray | None = None, profile: Any = None, on_frame: Any = None) -> Any:
+    """The visual chain (``stages.visual.visual_episode``) on one ingested episode, with this process's
+    resources: cached renderers, the link poses of the episode's joints, loaded diffusion models.
+
+    ``visual``: a ``VisualConfig`` (None = defaults); ``reference``: the empty-workspace reference
+    (:func:`pipeline.resources.reference_scene`); ``frame_keep`` / ``profile`` / ``on_frame``: as
+    ``visual_episode``'s.
+    """
+    from stages.encoder_to_pose import encoder_to_pose
+    from stages.visual import VisualConfig, visual_episode
+
+    vcfg = visual if visual is not None else VisualConfig()
+    cfg = ctx.config
+    arms = list(ingested.joints_rad)
+    models = render_models(cfg.robot_urdf, cfg.exoskeleton_urdf, ingested.intrinsics, arms)
+    # The renderers' link poses, from the joints the pose stage read. Computed here rather than read from
+    # the pose stage's output: the visual stage's DAG inputs stay (ingest, filter), so the pose entries and
+    # the filter are shared by --visual passthrough and adapt, and a new exoskeleton URDF re-runs visual only.
+    pose = encoder_to_pose(ingested, cfg, ctx.calibration, arm_kinematics(ctx),
+                           link_arms=link_kinematics(cfg.robot_urdf, {a: cfg.arms[a].joints for a in arms}),
+                           exo_arms=exo_kinematics(ctx))
+    # loaded only where the chain would reach the refiner (an empty episode never does)
+    diffusion = controlnet_models(vcfg.controlnet) if vcfg.refine == "controlnet" and ingested.n_frames else None
+    return visual_episode(ingested, pose, ctx.calibration, models, reference=reference, visual=vcfg,
+                          profile=profile, on_frame=on_frame, frame_keep=frame_keep, diffusion=diffusion)
+
+
 def adapt_visual_stage(ctx: RunContext, source: EpisodeSource, ingested: Any, verdict: Any) -> Any:
     from schemas.episode import VisualEpisode
-    from stages.visual import VisualConfig, visual_episode
+    from stages.visual import VisualConfig
 
     if not verdict.keep:  # not written: nothing to adapt
         h, w = ingested.rgb.shape[1:3]
         return VisualEpisode(rgb=np.zeros((0, h, w, 3), np.uint8), depth_mm=np.zeros((0, h, w), np.uint16),
                              human_mask=np.zeros((0, h, w), bool), robot_mask=np.zeros((0, h, w), bool))
-    return visual_episode(ingested, ctx.config, ctx.calibration, reference=reference_scene(ctx),
-                          visual=VisualConfig.from_dict(ctx.options.get("visual_config")),
+    reference = reference_scene(ctx)
+    return adapt_ingested(ctx, ingested, VisualConfig.from_dict(ctx.options.get("visual_config")), reference,
                           frame_keep=verdict.frame_keep)
 
 

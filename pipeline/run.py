@@ -38,7 +38,6 @@ from typing import IO, Any
 import numpy as np
 
 from pipeline.cache import StageCache, _json_default, hold_for_tests, pid_alive
-from pipeline.cli import project_version
 from pipeline.dag import (
     SCAN,
     EpisodeGraph,
@@ -53,6 +52,7 @@ from pipeline.dag import (
 from pipeline.executor import Executor, PathCheck, make_executor, peak_rss_mb
 from pipeline.progress import WRITE, ProgressDisplay
 from pipeline.report import EpisodeRecord, RunReport, uncertain_summary
+from pipeline.version import project_version
 from schemas.calibration import load_calibration
 from schemas.config import DatasetConfig, DatasetPaths, load_dataset_config
 from schemas.errors import InputError

@@ -1,23 +1,23 @@
 """Time :meth:`render.renderer.Renderer.render` on the real Flexiv Rizon 4 at 640x360.
 
-``python -m render.bench`` prints milliseconds per frame. The arm is posed by a minimal URDF chain
-walker (:func:`urdf_link_poses`) so the benchmark needs nothing from ``kinematics/``; it is a test and
-benchmark helper only (no mimic joints, no limits), not the project's FK.
+``python -m render.bench`` prints milliseconds per frame. The arm is posed by a minimal chain walker
+(:func:`urdf_link_poses`) over the tree that :func:`kinematics.urdf.load_urdf` reads, so the benchmark
+needs nothing of ``kinematics.chain``'s FK stack; it is a test and benchmark helper only (no mimic
+joints, no limits), not the project's FK.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
-import xml.etree.ElementTree as ET
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from kinematics.urdf import UrdfJoint, load_urdf
 from render.renderer import Renderer, part_poses_from_links
-from render.urdf_visuals import origin_to_matrix
 from schemas.calibration import CameraIntrinsics
 
 RIZON4_URDF = Path(__file__).resolve().parents[2] / "shared" / "robots" / "rizon4" / "rizon4.urdf"
@@ -43,32 +43,23 @@ def axis_angle_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
 def urdf_link_poses(urdf_path: str | Path, q: Mapping[str, float] | None = None) -> dict[str, np.ndarray]:
     """T_root_link (4, 4) of every link for joint values ``q`` (rad / m; missing joints are 0)."""
     q = dict(q or {})
-    root = ET.parse(urdf_path).getroot()
-    children: dict[str, list[ET.Element]] = {}
-    child_links = set()
-    for j in root.findall("joint"):
-        children.setdefault(j.find("parent").get("link"), []).append(j)
-        child_links.add(j.find("child").get("link"))
-    links = [lnk.get("name") for lnk in root.findall("link")]
+    model = load_urdf(urdf_path)
+    children: dict[str, list[UrdfJoint]] = {}
+    for j in model.joints.values():
+        children.setdefault(j.parent, []).append(j)
     poses: dict[str, np.ndarray] = {}
-    stack = [(name, np.eye(4)) for name in links if name not in child_links]
+    stack = [(model.root_link, np.eye(4))]
     while stack:
         link, T = stack.pop()
         poses[link] = T
         for j in children.get(link, []):
-            o = j.find("origin")
-            xyz = np.array([float(x) for x in (o.get("xyz", "0 0 0") if o is not None else "0 0 0").split()])
-            rpy = np.array([float(x) for x in (o.get("rpy", "0 0 0") if o is not None else "0 0 0").split()])
-            T_joint = origin_to_matrix(xyz, rpy)
-            ax = j.find("axis")
-            axis = np.array([float(x) for x in (ax.get("xyz") if ax is not None else "1 0 0").split()])
-            value = float(q.get(j.get("name"), 0.0))
+            value = float(q.get(j.name, 0.0))
             T_move = np.eye(4)
-            if j.get("type") in ("revolute", "continuous"):
-                T_move[:3, :3] = axis_angle_matrix(axis, value)
-            elif j.get("type") == "prismatic":
-                T_move[:3, 3] = axis / np.linalg.norm(axis) * value
-            stack.append((j.find("child").get("link"), T @ T_joint @ T_move))
+            if j.type in ("revolute", "continuous"):
+                T_move[:3, :3] = axis_angle_matrix(j.axis, value)
+            elif j.type == "prismatic":
+                T_move[:3, 3] = j.axis * value  # load_urdf gives unit axes
+            stack.append((j.child, T @ j.T_parent_child0 @ T_move))
     return poses
 
 

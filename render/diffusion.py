@@ -231,7 +231,7 @@ def make_scheduler(name: str, config: dict[str, Any]) -> Any:
         return DDPMScheduler.from_config(config)
     if name == "ddim":
         return DDIMScheduler.from_config(config)
-    raise InputError(f"unknown scheduler {name!r}; expected one of {SCHEDULERS}", key="tools.controlnet.scheduler")
+    raise InputError(f"unknown scheduler {name!r}; expected one of {SCHEDULERS}", key="controlnet.scheduler")
 
 
 @torch.no_grad()
@@ -333,7 +333,7 @@ class ControlNetSampler:
         if models.controlnet is None:
             raise ValueError("the sampler needs a ControlNet")
         if steps < 1:
-            raise InputError(f"steps must be >= 1, got {steps}", key="tools.controlnet.steps")
+            raise InputError(f"steps must be >= 1, got {steps}", key="controlnet.steps")
         self.models, self.steps, self.guidance_scale = models, int(steps), float(guidance_scale)
         self.scheduler_name, self.device, self.dtype = scheduler, torch.device(device), dtype
         self.conditioning_scale = float(conditioning_scale)
@@ -467,5 +467,5 @@ def pick_dtype(name: str, device: torch.device) -> torch.dtype:
     table = {"fp32": torch.float32, "float32": torch.float32, "fp16": torch.float16, "float16": torch.float16,
              "bf16": torch.bfloat16, "bfloat16": torch.bfloat16}
     if name not in table:
-        raise InputError(f"unknown dtype {name!r}; expected auto, fp32, fp16 or bf16", key="tools.controlnet.dtype")
+        raise InputError(f"unknown dtype {name!r}; expected auto, fp32, fp16 or bf16", key="controlnet.dtype")
     return table[name]

@@ -1,9 +1,9 @@
-"""Read every ``<visual>`` of a URDF into triangle meshes expressed in their link's frame.
+"""Turn every ``<visual>`` of a URDF into a triangle mesh expressed in its link's frame.
 
-We parse the XML ourselves because pytorch-kinematics (used for FK) keeps only the first visual of
-each link, and because the renderer needs colours, scales and primitive shapes that FK libraries
-drop. Each returned :class:`Visual` already has the visual's ``<origin>`` and the mesh ``scale``
-applied, so the renderer only needs ``T_camera_link`` to place it.
+The URDF itself is read by :func:`kinematics.urdf.load_urdf_visuals` (the project's one URDF
+parser: every visual of each link, with colours, scales and primitive shapes); here those visuals
+become meshes. Each returned :class:`Visual` already has the visual's ``<origin>`` and the mesh
+``scale`` applied, so the renderer only needs ``T_camera_link`` to place it.
 
 Meshes are loaded with trimesh (OBJ / STL / DAE; DAE needs the optional ``pycollada`` package),
 decimated with Open3D's quadric decimation when heavier than ``max_triangles``, and cached on disk
@@ -12,18 +12,17 @@ decimated with Open3D's quadric decimation when heavier than ``max_triangles``, 
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import logging
 import os
 import tempfile
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from kinematics.urdf import rpy_to_matrix
+from kinematics.urdf import UrdfGeometry, UrdfVisual, load_urdf_visuals
+from schemas.digest import sha256_file
 from schemas.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -67,53 +66,6 @@ def default_cache_dir() -> Path:
 
 
 # ----------------------------------------------------------------------------------------------
-# Small geometry helpers
-
-
-
-
-def origin_to_matrix(xyz: np.ndarray, rpy: np.ndarray) -> np.ndarray:
-    """4x4 transform from a URDF ``<origin xyz rpy>``."""
-    T = np.eye(4)
-    T[:3, :3] = rpy_to_matrix(rpy)
-    T[:3, 3] = xyz
-    return T
-
-
-def _floats(text: str | None, n: int, default: tuple[float, ...] | None, *, file: Path, key: str) -> np.ndarray:
-    """Parse ``n`` whitespace-separated numbers; ``default`` when absent (None: the value is required)."""
-    if text is None:
-        if default is None:
-            raise InputError("missing required attribute", file=file, key=key)
-        return np.array(default, dtype=np.float64)
-    try:
-        values = np.array([float(t) for t in text.split()], dtype=np.float64)
-    except ValueError:
-        raise InputError(f"expected {n} numbers, got {text!r}", file=file, key=key) from None
-    if n == 3 and values.size == 1:  # scale="0.001" is accepted by ROS tools as a uniform scale
-        values = np.repeat(values, 3)
-    if values.size != n or not np.all(np.isfinite(values)):
-        raise InputError(f"expected {n} finite numbers, got {text!r}", file=file, key=key)
-    return values
-
-
-def _parse_origin(elem: ET.Element | None, *, file: Path, key: str) -> np.ndarray:
-    if elem is None:
-        return np.eye(4)
-    xyz = _floats(elem.get("xyz"), 3, (0.0, 0.0, 0.0), file=file, key=f"{key}.origin.xyz")
-    rpy = _floats(elem.get("rpy"), 3, (0.0, 0.0, 0.0), file=file, key=f"{key}.origin.rpy")
-    return origin_to_matrix(xyz, rpy)
-
-
-def _material_color(elem: ET.Element, *, file: Path, key: str) -> np.ndarray | None:
-    color = elem.find("color")
-    if color is None or color.get("rgba") is None:
-        return None
-    rgba = _floats(color.get("rgba"), 4, (0.7, 0.7, 0.7, 1.0), file=file, key=f"{key}.color.rgba")
-    return np.clip(rgba[:3], 0.0, 1.0)
-
-
-# ----------------------------------------------------------------------------------------------
 # Mesh files
 
 
@@ -149,14 +101,6 @@ def resolve_mesh_path(filename: str, urdf_path: Path, link: str | None = None) -
     of_link = f" of link {link!r}" if link else ""
     raise InputError(f"mesh file {filename!r}{of_link} not found (looked at "
                      f"{', '.join(str(c) for c in candidates[:4])})", file=urdf_path)
-
-
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _trimesh_load(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -245,7 +189,7 @@ def load_mesh(path: str | Path, max_triangles: int = DEFAULT_MAX_TRIANGLES,
     if not path.is_file():
         raise InputError("mesh file not found", file=path)
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    key = f"v{_CACHE_VERSION}_{_file_sha256(path)}_t{int(max_triangles)}.npz"
+    key = f"v{_CACHE_VERSION}_{sha256_file(path)}_t{int(max_triangles)}.npz"
     cached = cache / key
     if cached.is_file():
         try:
@@ -281,25 +225,18 @@ def _write_cache(cached: Path, v: np.ndarray, t: np.ndarray, c: np.ndarray | Non
 # Primitives
 
 
-def _primitive(geom: ET.Element, *, file: Path, key: str) -> tuple[np.ndarray, np.ndarray, str] | None:
+def _primitive_mesh(geom: UrdfGeometry) -> tuple[np.ndarray, np.ndarray, str]:
+    """Vertices, triangles and source name of a box / cylinder / sphere (metres, centred on the origin)."""
     import trimesh
 
-    box, cyl, sph = geom.find("box"), geom.find("cylinder"), geom.find("sphere")
-    if box is not None:
-        size = _floats(box.get("size"), 3, None, file=file, key=f"{key}.box.size")
-        m = trimesh.creation.box(extents=size)
-        return np.asarray(m.vertices), np.asarray(m.faces), "box"
-    if cyl is not None:
-        r = _floats(cyl.get("radius"), 1, None, file=file, key=f"{key}.cylinder.radius")[0]
-        length = _floats(cyl.get("length"), 1, None, file=file, key=f"{key}.cylinder.length")[0]
+    if geom.kind == "box":
+        m = trimesh.creation.box(extents=geom.size)
+    elif geom.kind == "cylinder":
         # URDF cylinders are centred on the origin with their axis along z, as trimesh's are.
-        m = trimesh.creation.cylinder(radius=r, height=length, sections=32)
-        return np.asarray(m.vertices), np.asarray(m.faces), "cylinder"
-    if sph is not None:
-        r = _floats(sph.get("radius"), 1, None, file=file, key=f"{key}.sphere.radius")[0]
-        m = trimesh.creation.icosphere(subdivisions=3, radius=r)
-        return np.asarray(m.vertices), np.asarray(m.faces), "sphere"
-    return None
+        m = trimesh.creation.cylinder(radius=geom.radius, height=geom.length, sections=32)
+    else:
+        m = trimesh.creation.icosphere(subdivisions=3, radius=geom.radius)
+    return np.asarray(m.vertices), np.asarray(m.faces), geom.kind
 
 
 # ----------------------------------------------------------------------------------------------
@@ -314,68 +251,28 @@ def load_visuals(urdf_path: str | Path, max_triangles: int = DEFAULT_MAX_TRIANGL
     be defined anywhere in the file), else the mesh file's own colours, else light grey.
     ``max_triangles`` is per visual. Raises :class:`InputError` for unreadable files or bad values.
     """
-    urdf_path = Path(urdf_path)
-    if not urdf_path.is_file():
-        raise InputError("URDF file not found", file=urdf_path)
-    try:
-        root = ET.parse(urdf_path).getroot()
-    except ET.ParseError as exc:
-        raise InputError(f"not valid XML: {exc}", file=urdf_path) from None
-    if root.tag != "robot":
-        raise InputError(f"root element is <{root.tag}>, expected <robot>", file=urdf_path)
-
-    named_colors: dict[str, np.ndarray] = {}
-    # Robot-level definitions first, then named inline ones (urdfdom also registers those).
-    for mat in [*root.findall("material"), *root.iter("material")]:
-        name, color = mat.get("name"), _material_color(mat, file=urdf_path, key=f"material {mat.get('name')}")
-        if name and color is not None:
-            named_colors.setdefault(name, color)
-
-    visuals: list[Visual] = []
-    for link in root.findall("link"):
-        link_name = link.get("name")
-        if not link_name:
-            raise InputError("link without a name", file=urdf_path)
-        for i, vis in enumerate(link.findall("visual")):
-            key = f"link {link_name} visual {i}"
-            visuals.append(_load_visual(vis, link_name, named_colors, urdf_path=urdf_path, key=key,
-                                        max_triangles=max_triangles, cache_dir=cache_dir))
-    return visuals
+    urdf = load_urdf_visuals(urdf_path)
+    return [_mesh_visual(vis, urdf.path, max_triangles=max_triangles, cache_dir=cache_dir) for vis in urdf.visuals]
 
 
-def _load_visual(vis: ET.Element, link_name: str, named_colors: dict[str, np.ndarray], *, urdf_path: Path,
-                 key: str, max_triangles: int, cache_dir: str | Path | None) -> Visual:
-    T_link_visual = _parse_origin(vis.find("origin"), file=urdf_path, key=key)
-    geom = vis.find("geometry")
-    if geom is None:
-        raise InputError("visual without <geometry>", file=urdf_path, key=key)
+def _mesh_visual(vis: UrdfVisual, urdf_path: Path, *, max_triangles: int, cache_dir: str | Path | None) -> Visual:
+    geom = vis.geometry
     face_colors = None
     scale = np.ones(3)
-    mesh = geom.find("mesh")
-    if mesh is not None:
-        filename = mesh.get("filename")
-        if not filename:
-            raise InputError("mesh without a filename", file=urdf_path, key=key)
-        mesh_path = resolve_mesh_path(filename, urdf_path, link=link_name)
+    if geom.kind == "mesh":
+        mesh_path = resolve_mesh_path(geom.filename, urdf_path, link=vis.link)  # type: ignore[arg-type]
         v, t, face_colors = load_mesh(mesh_path, max_triangles, cache_dir)
-        scale = _floats(mesh.get("scale"), 3, (1.0, 1.0, 1.0), file=urdf_path, key=f"{key}.mesh.scale")
+        scale = geom.scale  # type: ignore[assignment]
         source = str(mesh_path)
     else:
-        prim = _primitive(geom, file=urdf_path, key=key)
-        if prim is None:
-            raise InputError("geometry is none of mesh/box/cylinder/sphere", file=urdf_path, key=key)
-        v, t, source = prim
+        v, t, source = _primitive_mesh(geom)
     t = np.asarray(t, dtype=np.int32)
     if np.prod(scale) < 0:  # a mirroring scale flips the winding; keep normals pointing outwards
         t = t[:, ::-1].copy()
+    T_link_visual = vis.T_link_visual
     v_link = (np.asarray(v, dtype=np.float64) * scale) @ T_link_visual[:3, :3].T + T_link_visual[:3, 3]
 
-    color = None
-    mat = vis.find("material")
-    if mat is not None:
-        color = _material_color(mat, file=urdf_path, key=f"{key}.material")
-        if color is None and mat.get("name") in named_colors:
-            color = named_colors[mat.get("name")]
+    color = vis.color_rgb
     if color is not None:
         face_colors = None  # the URDF's explicit material wins over the mesh file's colours
     elif face_colors is not None:
@@ -384,8 +281,8 @@ def _load_visual(vis: ET.Element, link_name: str, named_colors: dict[str, np.nda
             color, face_colors = face_colors[0], None
     else:
         color = DEFAULT_COLOR_RGB.copy()
-    return Visual(link=link_name, vertices_link=v_link, triangles=t, color_rgb=np.asarray(color, dtype=np.float64),
-                  source=source, name=vis.get("name"), face_colors_rgb=face_colors)
+    return Visual(link=vis.link, vertices_link=v_link, triangles=t, color_rgb=np.asarray(color, dtype=np.float64),
+                  source=source, name=vis.name, face_colors_rgb=face_colors)
 
 
 def group_by_link(visuals: list[Visual]) -> dict[str, list[Visual]]:

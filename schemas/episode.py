@@ -49,12 +49,18 @@ class PoseEpisode:
     ``state`` and ``joints`` are the contract's ``observation.state`` / ``observation.joints``
     layouts (per arm, left first): state = TCP xyz (m), rotation 6D (``R[:2, :].reshape(6)``),
     gripper width (m); joints = 7 joint angles (rad), gripper width (m).
+
+    ``robot_link_poses`` / ``exo_link_poses`` (arm -> link -> (N, 4, 4) ``T_base_link``, float64) are what
+    the visual stage renders from; present only when the pipeline adapts the images, and ``exo_link_poses``
+    only when the exoskeleton's URDF is not the robot's (else the robot's serve both).
     """
 
     T_camera_tcp: dict[str, np.ndarray]  # arm -> (N, 4, 4)
     state: np.ndarray  # (N, 10 * arms) float32
     joints: np.ndarray  # (N, 8 * arms) float32
     joint_limit_violations: dict[str, int] = field(default_factory=dict)  # arm -> frames outside limits
+    robot_link_poses: dict[str, dict[str, np.ndarray]] | None = None  # arm -> link -> (N, 4, 4)
+    exo_link_poses: dict[str, dict[str, np.ndarray]] | None = None  # arm -> link -> (N, 4, 4)
 
 
 @dataclass

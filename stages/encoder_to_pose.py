@@ -8,6 +8,8 @@ R_camera_tcp), gripper width (m); joints per arm = 7 joint angles (rad), gripper
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 
 from kinematics.chain import ArmKinematics
@@ -34,10 +36,18 @@ def count_limit_violations(q_rad: np.ndarray, lower_rad: np.ndarray, upper_rad: 
 
 
 def encoder_to_pose(ep: IngestedEpisode, config: DatasetConfig, calibration: Calibration,
-                    arms: dict[str, ArmKinematics]) -> PoseEpisode:
-    """TCP poses (camera frame), ``observation.state`` and ``observation.joints`` for every frame of ``ep``."""
+                    arms: dict[str, ArmKinematics], link_arms: Mapping[str, ArmKinematics] | None = None,
+                    exo_arms: Mapping[str, ArmKinematics] | None = None) -> PoseEpisode:
+    """TCP poses (camera frame), ``observation.state`` and ``observation.joints`` for every frame of ``ep``.
+
+    Given ``link_arms`` (the robot's kinematics; ``link_poses`` does not depend on the TCP, so ``arms``
+    serves), also every robot link's pose, and given ``exo_arms`` too (the exoskeleton's, when its URDF
+    is not the robot's) every exoskeleton link's, posed by the same joints: what the visual stage renders.
+    """
     n = ep.n_frames
     T_camera_tcp: dict[str, np.ndarray] = {}
+    robot_links: dict[str, dict[str, np.ndarray]] | None = {} if link_arms is not None else None
+    exo_links: dict[str, dict[str, np.ndarray]] | None = {} if robot_links is not None and exo_arms else None
     state_blocks, joint_blocks = [], []
     violations: dict[str, int] = {}
     for arm in config.arm_names:
@@ -57,9 +67,13 @@ def encoder_to_pose(ep: IngestedEpisode, config: DatasetConfig, calibration: Cal
         state_blocks.append(state_from_poses(T, width))
         joint_blocks.append(np.concatenate([q, width[:, None]], axis=1))
         violations[arm] = count_limit_violations(q, arms[arm].joint_lower_rad, arms[arm].joint_upper_rad)
+        if robot_links is not None and link_arms is not None:
+            robot_links[arm] = link_arms[arm].link_poses(q, width)
+        if exo_links is not None and exo_arms is not None:
+            exo_links[arm] = exo_arms[arm].link_poses(q, width)
     n_arms = len(config.arm_names)
     state = np.concatenate(state_blocks, axis=1) if state_blocks else np.zeros((n, 0))
     joints = np.concatenate(joint_blocks, axis=1) if joint_blocks else np.zeros((n, 0))
     assert state.shape[1] == len(STATE_FIELDS) * n_arms and joints.shape[1] == len(JOINT_FIELDS) * n_arms
     return PoseEpisode(T_camera_tcp=T_camera_tcp, state=state.astype(np.float32), joints=joints.astype(np.float32),
-                       joint_limit_violations=violations)
+                       joint_limit_violations=violations, robot_link_poses=robot_links, exo_link_poses=exo_links)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import cv2
 import numpy as np
@@ -160,31 +160,49 @@ class ControlNetConfig:
                                  key=f"visual.controlnet.{key}")
 
 
-_LOADED: dict[tuple, tuple] = {}
-"""(base, controlnet, device, dtype, compile) -> (models, device, dtype): loading SD takes seconds and
-gigabytes, so a process keeps the last one for all its episodes."""
+class DiffusionResources(NamedTuple):
+    """The ControlNet refiner's loaded models and where they run (built by :func:`load_diffusion`)."""
+
+    models: Any  # render.diffusion.DiffusionModels (base + controlnet, moved to device/dtype, maybe compiled)
+    device: Any  # torch.device
+    dtype: Any  # torch.dtype
 
 
-def _load(cfg: ControlNetConfig) -> tuple[Any, Any, Any]:
+def _placement(cfg: ControlNetConfig) -> tuple[Any, Any, bool]:
+    """(device, dtype, compile) that ``cfg`` asks for on this machine."""
+    from render import diffusion as dm
+
+    device = dm.pick_device(cfg.device)
+    dtype = dm.pick_dtype(cfg.dtype, device)
+    return device, dtype, cfg.compile == "on" or (cfg.compile == "auto" and device.type == "cuda")
+
+
+def diffusion_key(cfg: ControlNetConfig) -> tuple:
+    """What the loaded models of ``cfg`` depend on: (base, controlnet, device, dtype, compile); a process
+    that keeps loaded models reuses them for every config with the same key."""
+    device, dtype, compile_on = _placement(cfg)
+    return (cfg.base_model, cfg.controlnet, str(device), str(dtype), compile_on)
+
+
+def load_diffusion(cfg: ControlNetConfig) -> DiffusionResources:
+    """Load Stable Diffusion + the ControlNet of ``cfg`` from its local weights (InputError if missing).
+
+    Takes seconds and gigabytes: callers that adapt many episodes load once and pass the result to
+    :class:`ControlNetRefiner` (the pipeline keeps it per process).
+    """
     import torch
 
     from render import diffusion as dm
 
     cfg.check_weights()
-    device = dm.pick_device(cfg.device)
-    dtype = dm.pick_dtype(cfg.dtype, device)
-    compile_on = cfg.compile == "on" or (cfg.compile == "auto" and device.type == "cuda")
-    key = (cfg.base_model, cfg.controlnet, str(device), str(dtype), compile_on)
-    if key not in _LOADED:
-        _LOADED.clear()
-        models = dm.load_base(cfg.base_model)
-        models.controlnet = dm.load_controlnet(cfg.controlnet)
-        models.to(device, dtype)
-        if compile_on:
-            models.unet = torch.compile(models.unet)
-            models.controlnet = torch.compile(models.controlnet)
-        _LOADED[key] = (models, device, dtype)
-    return _LOADED[key]
+    device, dtype, compile_on = _placement(cfg)
+    models = dm.load_base(cfg.base_model)
+    models.controlnet = dm.load_controlnet(cfg.controlnet)
+    models.to(device, dtype)
+    if compile_on:
+        models.unet = torch.compile(models.unet)
+        models.controlnet = torch.compile(models.controlnet)
+    return DiffusionResources(models, device, dtype)
 
 
 class ControlNetRefiner:
@@ -194,15 +212,18 @@ class ControlNetRefiner:
     refined frame's latent trajectory). Only frames flagged ``selected`` (those the dataset keeps)
     are generated; the others get the classical :class:`Harmoniser` so QA videos stay complete.
     The returned image equals the render outside the robot mask, so the overlay's z-test decides alone
-    what of the generated robot shows.
+    what of the generated robot shows. ``diffusion``: the loaded models (:func:`load_diffusion`); None
+    loads them for this refiner alone.
     """
 
-    def __init__(self, config: ControlNetConfig | None = None) -> None:
+    def __init__(self, config: ControlNetConfig | None = None, diffusion: DiffusionResources | None = None
+                 ) -> None:
         from render import diffusion as dm
 
         self.config = cfg = config or ControlNetConfig()
         self.batch_size = max(1, int(cfg.batch_size))
-        self.models, self.device, self.dtype = _load(cfg)
+        # loaded models from the caller (the pipeline keeps them per process), else loaded here
+        self.models, self.device, self.dtype = diffusion if diffusion is not None else load_diffusion(cfg)
         trained = dm.read_refine_meta(cfg.controlnet)
         self.short_side = int(trained.get("short_side", 0)) if cfg.short_side == 0 else max(0, cfg.short_side)
         self.sampler = dm.ControlNetSampler(
@@ -273,8 +294,12 @@ def refine_frames(refiner: Refiner, robot_rgb: np.ndarray, robot_mask: np.ndarra
 REFINERS = ("harmonise", "mask-only", "none", "controlnet")
 
 
-def make_refiner(name: str, controlnet: ControlNetConfig | None = None) -> Refiner:
-    """A fresh refiner (per episode: the harmoniser and the ControlNet keep temporal state) by name."""
+def make_refiner(name: str, controlnet: ControlNetConfig | None = None,
+                 diffusion: DiffusionResources | None = None) -> Refiner:
+    """A fresh refiner (per episode: the harmoniser and the ControlNet keep temporal state) by name.
+
+    ``diffusion``: loaded models for ``controlnet`` (:func:`load_diffusion`), reused across episodes.
+    """
     if name == "harmonise":
         return Harmoniser()
     if name == "mask-only":
@@ -282,5 +307,5 @@ def make_refiner(name: str, controlnet: ControlNetConfig | None = None) -> Refin
     if name == "none":
         return NoRefine()
     if name == "controlnet":
-        return ControlNetRefiner(controlnet)
+        return ControlNetRefiner(controlnet, diffusion)
     raise InputError(f"unknown refine mode {name!r}; expected one of {REFINERS}")

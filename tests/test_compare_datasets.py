@@ -110,7 +110,7 @@ def test_json_and_html_report(same_result: tuple[dict, Path]) -> None:
     def no_nan(token: str) -> None:
         raise AssertionError(f"non-standard JSON constant {token}")
 
-    doc = json.loads((out / "tools.compare.json").read_text(), parse_constant=no_nan)
+    doc = json.loads((out / "compare.json").read_text(), parse_constant=no_nan)
     for key in ("c2st_image_acc", "c2st_state_acc", "c2st_action_acc", "c2st_depth_acc", "distances"):
         assert key in doc
     assert set(doc["distances"]) == {"observation.state", "action"}
@@ -129,7 +129,7 @@ def test_cli_and_episode_limit(datasets: dict[str, Path], tmp_path: Path, capsys
     rc = main([str(datasets["ref"]), str(datasets["diff"]), "--out", str(out), "--no-report", "--max-frames", "40",
                "--max-episodes", "4", "--permutations", "2"])
     assert rc == 0
-    doc = json.loads((out / "tools.compare.json").read_text())
+    doc = json.loads((out / "compare.json").read_text())
     assert doc["a"]["rows_read"] == 4 * FRAMES and doc["episodes"]["a"]["episodes_read"] == 4
     assert doc["a"]["frames_sampled"] == 40
     assert "observation.extra: only in B" in capsys.readouterr().out
@@ -142,4 +142,4 @@ def test_accepts_open_dataset_objects(datasets: dict[str, Path], tmp_path: Path)
     ds = LeRobotDataset("local/ref", root=datasets["ref"], episodes=[0, 2, 4])
     res = compare_datasets(ds, datasets["same"], tmp_path, report=False, max_frames=30, permutations=2)
     assert res["a"]["rows_read"] == 3 * FRAMES and res["episodes"]["a"]["episodes_read"] == 3
-    assert res["c2st_image_acc"] is not None and (tmp_path / "tools.compare.json").is_file()
+    assert res["c2st_image_acc"] is not None and (tmp_path / "compare.json").is_file()

@@ -376,7 +376,7 @@ def test_suite_layout_and_conversion(tmp_path: Path, monkeypatch: pytest.MonkeyP
         (tmp_path / name / "dataset.yaml").write_text("task: t\n")
     (tmp_path / "conv_b" / "meta").mkdir(parents=True)
     (tmp_path / "conv_b" / "meta" / "info.json").write_text("{}")  # already converted
-    out = tmp_path / "tools.fidelity.json"
+    out = tmp_path / "fidelity.json"
     assert suite.main(["--scene", "default", str(tmp_path / "a"), str(tmp_path / "conv_a"),
                        "--scene", "hard", str(tmp_path / "b"), str(tmp_path / "conv_b"),
                        "--workers", "1", "--out", str(out)]) == 0
@@ -429,7 +429,7 @@ def test_fidelity_cli_new_keys_on_written_dataset(tmp_path: Path) -> None:
     write_dataset(out, [ep], repo_id="local/t", fps=10, arms=["left"],
                   airexo_meta=airexo_metadata(intr, Calibration(arms={}, camera=intr), [],
                                               {"inputs": {}, "config": {}, "project_version": "test"}))
-    report = tmp_path / "tools.fidelity.json"
+    report = tmp_path / "fidelity.json"
     assert main([str(ds_dir), str(out), "--out", str(report)]) == 0
     res = json.loads(report.read_text())
     assert res["human_px"] == n * 32 * 64 and res["human_indistinct_px"] == 0

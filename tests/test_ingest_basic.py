@@ -266,9 +266,9 @@ def test_explicit_span_without_markers(tmp_path: Path) -> None:
 
 def test_frames_spanning_several_storage_blocks(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # Tiny blocks (3 colour frames each) so that draining crosses block boundaries with drops in between.
-    import stages.ingest
+    import stages.ingest.pairing
 
-    monkeypatch.setattr(stages.ingest._FrameStore, "BLOCK_BYTES", 400)
+    monkeypatch.setattr(stages.ingest.pairing.FrameStore, "BLOCK_BYTES", 400)
     missing = {2, 3, 7, 11}
     w = write_recording(tmp_path / "b.mcap", n_frames=13, depth_offset_ns=lambda k: None if k in missing else 0)
     ep = ingest(w.path)

@@ -91,3 +91,30 @@ def test_rotation_angle() -> None:
     np.testing.assert_allclose(rotation_angle_rad(a.as_matrix(), b.as_matrix()), expected, atol=1e-9)
     tiny = Rotation.from_rotvec([1e-7, 0, 0]).as_matrix()
     assert rotation_angle_rad(np.eye(3), tiny) == pytest.approx(1e-7, rel=1e-6)
+
+
+def test_rise2_plugin_reads_rot6d_as_the_contract_writes_it() -> None:
+    """The RISE-2 plugin (its own distribution, so its own copies) uses the same rows convention."""
+    evaluate = pytest.importorskip("lerobot_policy_rise2.evaluate")
+    augmentation = pytest.importorskip("lerobot_policy_rise2.augmentation")
+    import torch
+
+    R = Rotation.random(64, random_state=3).as_matrix()
+    r6 = rotation_to_6d(R)
+    noisy = r6 + np.random.default_rng(3).normal(scale=0.05, size=r6.shape)
+    # Same Gram-Schmidt, operation for operation: bit-identical on float64.
+    np.testing.assert_array_equal(evaluate.rot6d_to_matrix(noisy), rotation_from_6d(noisy))
+    np.testing.assert_allclose(augmentation.rot6d_rows_to_matrix(torch.from_numpy(r6)).numpy(), R, atol=1e-12)
+    np.testing.assert_array_equal(augmentation.matrix_to_rot6d_rows(torch.from_numpy(R)).numpy(), r6)
+
+
+def test_calibration_torch_rot6d_agrees_with_the_numpy_one() -> None:
+    """calibrate's autograd form (one 6-vector, torch) is the same Gram-Schmidt as rotation_from_6d."""
+    torch = pytest.importorskip("torch")
+    from calibrate.refine import rotation_from_6d_torch
+
+    r6 = rotation_to_6d(Rotation.random(16, random_state=4).as_matrix())
+    noisy = r6 + np.random.default_rng(4).normal(scale=0.05, size=r6.shape)
+    for x in noisy:
+        got = rotation_from_6d_torch(torch.from_numpy(x)).numpy()
+        np.testing.assert_allclose(got, rotation_from_6d(x), atol=1e-12)

@@ -49,7 +49,7 @@ def _input_hashes(root: Path) -> dict[str, str]:
 def test_adapt_end_to_end(dataset: Path, tmp_path: Path) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from pipeline.registry import arm_kinematics
+    from pipeline.resources import arm_kinematics
     from pipeline.run import AdaptOptions, adapt
     from schemas.calibration import load_calibration
     from schemas.config import load_dataset_config

@@ -218,8 +218,8 @@ def test_missing_weights_name_the_path(tmp_path: Path, tiny_weights: dict[str, P
     with pytest.raises(InputError) as err:
         visual_config(cfg, [], root=tmp_path)
     assert str(tmp_path / "weights" / "sd15") in str(err.value)  # relative to dataset.yaml's folder
-    merged = visual_config(cfg, [f"tools.controlnet.base_model={tiny_weights['base']}",
-                                 f"tools.controlnet.controlnet={tiny_weights['controlnet']}"], root=tmp_path)
+    merged = visual_config(cfg, [f"controlnet.base_model={tiny_weights['base']}",
+                                 f"controlnet.controlnet={tiny_weights['controlnet']}"], root=tmp_path)
     assert merged["controlnet"]["base_model"] == str(tiny_weights["base"])
 
 
@@ -356,10 +356,10 @@ def test_pipeline_adapt_with_controlnet_on_the_short_sample(
 
     out = tmp_path / "cn"
     args = ["adapt", str(short_sample["recorded"]), str(out), "--workers", "0", "--no-qa", "--quiet", "--overwrite",
-            "--visual-set", "refine=controlnet", "--visual-set", f"tools.controlnet.base_model={tiny_weights['base']}",
-            "--visual-set", f"tools.controlnet.controlnet={tiny_weights['controlnet']}",
-            "--visual-set", "tools.controlnet.steps=2", "--visual-set", "tools.controlnet.short_side=96",
-            "--visual-set", "tools.controlnet.batch_size=8"]
+            "--visual-set", "refine=controlnet", "--visual-set", f"controlnet.base_model={tiny_weights['base']}",
+            "--visual-set", f"controlnet.controlnet={tiny_weights['controlnet']}",
+            "--visual-set", "controlnet.steps=2", "--visual-set", "controlnet.short_side=96",
+            "--visual-set", "controlnet.batch_size=8"]
     assert pipeline_main(args) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["stages"]["visual"]["computed"] == 2

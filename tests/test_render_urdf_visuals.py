@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kinematics.urdf import rpy_to_matrix
 from render import urdf_visuals
-from render.urdf_visuals import group_by_link, load_mesh, load_visuals, rpy_to_matrix
+from render.urdf_visuals import group_by_link, load_mesh, load_visuals
 from schemas.errors import InputError
 
 

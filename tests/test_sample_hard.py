@@ -102,8 +102,9 @@ def test_border_hand_enters_from_border_unattached(truth: list[dict[str, np.ndar
 
 def test_geometry_hovers_and_rests() -> None:
     # the second person's arm stays above the table top; the pushed box's bottom face lies on it
-    from tools.sample.generate import _RNG_HARD, _RNG_SCENE, _rng
+    from tools.sample.generate import _RNG_HARD, _RNG_SCENE
     from tools.sample.scene import build_scene
+    from tools.sample.seeds import seeded_rng as _rng
     from tools.sample.shapes import transformed
 
     scene = hard.with_pushed_object(build_scene(_rng(0, _RNG_SCENE)), _rng(0, _RNG_HARD))
@@ -173,7 +174,7 @@ def test_hard_teleop_matches_robot_domain(tmp_path: Path, hard_dir: Path,
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from schemas.features import KEY_RGB
-    from tools.sample.teleop import TELEOP_REPO_ID
+    from tools.sample.generate import TELEOP_REPO_ID
 
     out = tmp_path / "teleop"
     generate_sample(out, seed=0, n_episodes=1, short=True, mode="teleop", hard=True)

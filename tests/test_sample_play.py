@@ -1,4 +1,4 @@
-"""The sample's robot play dataset (``sample.play``): a contract folder whose joints are the robot's own.
+"""The sample's robot play dataset (``tools.sample.play``): a contract folder whose joints are the robot's own.
 
 Checked with the pipeline's own code: the folder validates, ingest returns the true joints, our
 render of the robot at the ingested joints covers exactly the robot in the recorded frames, and
@@ -18,14 +18,16 @@ import pytest
 
 from kinematics.chain import ArmKinematics
 from kinematics.descriptions import resolve_urdf
+from pipeline.resources import episode_renders
 from schemas.calibration import Calibration, load_calibration
 from schemas.config import DatasetConfig, DatasetPaths, load_dataset_config
 from schemas.episode import IngestedEpisode
 from stages.ingest import ingest_episode, read_reference, scan_episodes
 from stages.visual import EpisodeRenders
-from tools.sample.generate import _RNG_SCENE, ARM_JOINTS, _rng
+from tools.sample.generate import _RNG_SCENE, ARM_JOINTS
 from tools.sample.play import PLAY_TASK, RECORDING_NAME, generate_play
 from tools.sample.scene import build_scene
+from tools.sample.seeds import seeded_rng as _rng
 
 IN_MASK_MIN_LEVELS = 40.0
 """Our render vs the recorded robot: measured >= 98 levels per frame; a plain look would be ~3 (noise)."""
@@ -50,7 +52,7 @@ def play(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
 
 def _renders(ep: IngestedEpisode, config: DatasetConfig, calibration: Calibration) -> EpisodeRenders:
-    return EpisodeRenders(joints_rad=ep.joints_rad, gripper_width_m=ep.gripper_width_m, intrinsics=ep.intrinsics,
+    return episode_renders(joints_rad=ep.joints_rad, gripper_width_m=ep.gripper_width_m, intrinsics=ep.intrinsics,
                           T_camera_base={a: calibration.arms[a].T_camera_base for a in ep.joints_rad},
                           robot_urdf=config.robot_urdf, exo_urdf=config.exoskeleton_urdf,
                           joint_names={a: config.arms[a].joints for a in ep.joints_rad})

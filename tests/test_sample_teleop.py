@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from schemas.features import KEY_DEPTH, KEY_JOINTS, KEY_RGB, KEY_STATE
-from tools.sample.generate import generate_sample
-from tools.sample.teleop import TELEOP_REPO_ID
+from tools.sample.generate import TELEOP_REPO_ID, generate_sample
 
 pytestmark = pytest.mark.slow
 

@@ -29,11 +29,14 @@ OBJECT_MASKED_MAX = {"toy": 0.05, "held": 0.3, "pushed": 0.01}
 @pytest.fixture(scope="module")
 def hard_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """The short hard sample, adapted in process: per episode the masks and the aligned truth."""
+    from kinematics.chain import arm_joint_lower_rad
+    from pipeline.dag import RunContext
+    from pipeline.registry import adapt_ingested
     from schemas.calibration import load_calibration
     from schemas.config import DatasetPaths, load_dataset_config
     from stages.depth_adapt import reference_scene
-    from stages.ingest import ingest_episode, read_reference, robot_joint_lower_rad, scan_episodes
-    from stages.visual import VisualConfig, visual_episode
+    from stages.ingest import ingest_episode, read_reference, scan_episodes
+    from stages.visual import VisualConfig
     from tools.fidelity.evaluate import align_monotone, ground_truth_files
     from tools.sample.generate import generate_sample
 
@@ -48,12 +51,13 @@ def hard_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     info = __import__("json").loads((paths.ground_truth_dir / "info.json").read_text())
     episodes = []
     for span, gt_file in zip(spans, ground_truth_files(root), strict=True):
-        ep = ingest_episode(span, config, calibration, robot_joint_lower_rad(config))
+        ep = ingest_episode(span, config, calibration,
+                            arm_joint_lower_rad(config.robot_urdf, {a: s.joints for a, s in config.arms.items()}))
         gt = np.load(gt_file)
         joints = np.concatenate([np.concatenate([ep.joints_rad[a], ep.gripper_width_m[a][:, None]], axis=1)
                                  for a in config.arm_names], axis=1)
         frames = align_monotone(joints, gt["joints"].astype(np.float64))
-        vis = visual_episode(ep, config, calibration, reference, VisualConfig())
+        vis = adapt_ingested(RunContext(root, config, calibration), ep, VisualConfig(), reference)
         episodes.append({"mask": vis.human_mask, "uncertain": vis.uncertain_mask,
                          "human_case": gt["human_case"][frames], "object_case": gt["object_case"][frames]})
     return {"episodes": episodes, "human_cases": info["human_cases"], "object_cases": info["object_cases"]}

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import yaml
 
+from pipeline.resources import episode_renders
 from schemas.calibration import ArmCalibration, Calibration, CameraIntrinsics, GripperMapping
-from stages.visual import EpisodeRenders
 
 H, W, N = 64, 96, 4
 ARM_JOINTS = [f"joint{i}" for i in range(1, 8)]
@@ -41,7 +41,7 @@ def _setup() -> tuple[CameraIntrinsics, np.ndarray, dict, dict]:
 @pytest.mark.slow
 def test_episode_renders_builtin_models() -> None:
     intr, T, q, g = _setup()
-    r = EpisodeRenders(q, g, intr, {"left": T}, "builtin:rizon4", "builtin:airexo2", {"left": ARM_JOINTS})
+    r = episode_renders(q, g, intr, {"left": T}, "builtin:rizon4", "builtin:airexo2", {"left": ARM_JOINTS})
     exo, robot = r.exo(0), r.robot(0)
     assert exo.mask.sum() > 50 and (robot.depth_m > 0).sum() > 100
     assert exo.seed_mask.any() and not (exo.seed_mask & ~exo.mask).any()
@@ -50,7 +50,7 @@ def test_episode_renders_builtin_models() -> None:
     z = robot.depth_m[robot.depth_m > 0]
     assert 0.8 < z.min() and z.max() < 2.2  # the camera is 1.7 m from the base, the arm reaches towards it
     # a second episode reuses the built models (no rebuild: same renderer object)
-    r2 = EpisodeRenders(q, g, intr, {"left": T}, "builtin:rizon4", "builtin:airexo2", {"left": ARM_JOINTS})
+    r2 = episode_renders(q, g, intr, {"left": T}, "builtin:rizon4", "builtin:airexo2", {"left": ARM_JOINTS})
     assert r2._robot is r._robot
 
 
@@ -61,7 +61,7 @@ def test_fidelity_cli_on_written_dataset(tmp_path: Path) -> None:
     from tools.fidelity.__main__ import main
 
     intr, T, q, g = _setup()
-    r = EpisodeRenders(q, g, intr, {"left": T}, "builtin:rizon4", "builtin:airexo2", {"left": ARM_JOINTS})
+    r = episode_renders(q, g, intr, {"left": T}, "builtin:rizon4", "builtin:airexo2", {"left": ARM_JOINTS})
     yy, xx = np.mgrid[0:H, 0:W]
     scene = np.stack([(xx * 2) % 256, (yy * 3) % 256, np.full_like(xx, 90)], -1).astype(np.uint8)
     rgb = np.repeat(scene[None], N, 0)
@@ -94,7 +94,7 @@ def test_fidelity_cli_on_written_dataset(tmp_path: Path) -> None:
     write_dataset(out, [ep], repo_id="local/t", fps=10, arms=["left"],
                   airexo_meta=airexo_metadata(intr, cal, ["left"], {"inputs": {}, "config": {},
                                                                     "project_version": "test"}))
-    report = tmp_path / "tools.fidelity.json"
+    report = tmp_path / "fidelity.json"
     assert main([str(ds_dir), str(out), "--out", str(report)]) == 0
     res = json.loads(report.read_text())
     assert res["frames"] == N

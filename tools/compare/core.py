@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from tools.compare.c2st import c2st, torch_threads
-from tools.compare.distances import dimension_distance, feature_distances, pair_dims
+from tools.compare.distances import dimension_distance, feature_distances, paired_columns
 from tools.compare.images import (
     DepthAccumulator,
     ImageAccumulator,
@@ -34,6 +34,7 @@ from tools.compare.loading import (
     rgb_keys,
     sample_rows,
 )
+from tools.compare.report import write_report
 from tools.compare.schema import compare_schema, episode_stats
 
 logger = logging.getLogger(__name__)
@@ -55,17 +56,6 @@ def pair_keys(ka: list[str], kb: list[str]) -> list[tuple[str, str]]:
     if same:
         return same
     return list(zip(ka, kb, strict=False))
-
-
-def paired_columns(a: LoadedDataset, b: LoadedDataset, key: str) -> tuple[np.ndarray, np.ndarray, list[str]] | None:
-    """``key``'s columns on both sides, dimensions paired by ``pair_dims``, and their names; None if unpaired."""
-    if key not in a.lowdim or key not in b.lowdim:
-        return None
-    pairs = pair_dims(a.names(key), b.names(key))
-    if pairs is None:
-        return None
-    ia, ib, names = zip(*pairs, strict=True)
-    return a.lowdim[key][:, list(ia)], b.lowdim[key][:, list(ib)], list(names)
 
 
 def _lowdim_c2st(a: LoadedDataset, b: LoadedDataset, key: str, seed: int, permutations: int) -> dict[str, Any]:
@@ -323,10 +313,8 @@ def compare_datasets(a: Any, b: Any, out_dir: str | Path, *, max_frames: int = 4
         "timing_s": {"frames_a": frames_a.seconds, "frames_b": frames_b.seconds},
     }
     if report:
-        from tools.compare.report import write_report
-
         result["report"] = str(write_report(result, out_dir, frames_a, frames_b, da, db))
     result["timing_s"]["total"] = time.perf_counter() - t0
     doc = _jsonable(result)
-    (out_dir / "tools.compare.json").write_text(json.dumps(doc, indent=1))
+    (out_dir / "compare.json").write_text(json.dumps(doc, indent=1))
     return doc

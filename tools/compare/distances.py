@@ -70,6 +70,17 @@ def pair_dims(na: list[str], nb: list[str]) -> list[tuple[int, int, str]] | None
     return None
 
 
+def paired_columns(a: LoadedDataset, b: LoadedDataset, key: str) -> tuple[np.ndarray, np.ndarray, list[str]] | None:
+    """``key``'s columns on both sides, dimensions paired by ``pair_dims``, and their names; None if unpaired."""
+    if key not in a.lowdim or key not in b.lowdim:
+        return None
+    pairs = pair_dims(a.names(key), b.names(key))
+    if pairs is None:
+        return None
+    ia, ib, names = zip(*pairs, strict=True)
+    return a.lowdim[key][:, list(ia)], b.lowdim[key][:, list(ib)], list(names)
+
+
 def feature_distances(a: LoadedDataset, b: LoadedDataset) -> dict[str, Any]:
     """Distances for every low-dim feature both sides have, dimension by dimension.
 

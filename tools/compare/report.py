@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from tools.compare import plots
+from tools.compare.distances import paired_columns
 from tools.compare.loading import LoadedDataset
 
 CSS = """
@@ -242,8 +243,6 @@ def _section_episodes(result: dict[str, Any], labels: tuple[str, str], out_dir: 
 
 def _section_distances(result: dict[str, Any], da: LoadedDataset, db: LoadedDataset, labels: tuple[str, str],
                        out_dir: Path, fig_dir: Path) -> list[str]:
-    from tools.compare.core import paired_columns
-
     out = ["<h2>Per-dimension distances</h2>",
            "<p class='note'>Wasserstein-1 between A's and B's values of each dimension (in the dimension's unit), "
            "and divided by the pooled standard deviation (unit free, used for the ranking).</p>"]

@@ -3,8 +3,9 @@
 From robot *play* datasets (AirExo-2 Appendix A.3: the robot teleoperated at random in an empty
 workspace). A play dataset is a dataset folder of the recording contract whose joint topic carries
 the robot's own joint angles (``calibration.yaml``: zeros 0, signs +1); it is ingested with the
-pipeline's own ``stages.ingest`` and rendered with the same ``stages.visual.EpisodeRenders`` the
-refiner sees at inference, so the ControlNet learns exactly our render -> the real look.
+pipeline's own ingest stage (:mod:`pipeline.episode`) and rendered with the same
+``stages.visual.EpisodeRenders`` the refiner sees at inference, so the ControlNet learns exactly our
+render -> the real look.
 
 Pairs are fitted to the model grid (:class:`render.diffusion.FrameFit`, aspect kept) and appended to
 raw uint8 files as they are rendered (shapes in ``pairs.json``), memory-mapped while training, so a
@@ -65,20 +66,16 @@ def play_roots(play: Sequence[str | Path]) -> list[tuple[Path, list[Path]]]:
 def iter_play_frames(play: Sequence[str | Path], frame_stride: int = 1) -> Iterator[tuple[str, np.ndarray,
                                                                                       np.ndarray, np.ndarray]]:
     """(label, render RGB (H, W, 3), robot mask (H, W), real RGB (H, W, 3)) for every ``frame_stride``-th frame."""
-    from schemas.calibration import load_calibration
-    from schemas.config import DatasetPaths, load_dataset_config
-    from stages.ingest import ingest_episode, robot_joint_lower_rad, scan_episodes
-    from stages.visual import EpisodeRenders
+    from pipeline.episode import episode_context, run_episode_stages, scan_sources
+    from pipeline.resources import episode_renders
 
     for root, files in play_roots(play):
-        paths = DatasetPaths(root)
-        config = load_dataset_config(paths.dataset_yaml)
-        calibration = load_calibration(paths.calibration_yaml)
-        lower = robot_joint_lower_rad(config)
+        ctx = episode_context(root)
+        config, calibration = ctx.config, ctx.calibration
         for path in files:
-            for span in scan_episodes(path):
-                ep = ingest_episode(span, config, calibration, lower)
-                renders = EpisodeRenders(
+            for source in scan_sources(ctx, [path]):
+                ep = run_episode_stages(ctx, source, upto="ingest")["ingest"]
+                renders = episode_renders(
                     joints_rad=ep.joints_rad, gripper_width_m=ep.gripper_width_m, intrinsics=ep.intrinsics,
                     T_camera_base={a: calibration.arms[a].T_camera_base for a in ep.joints_rad},
                     robot_urdf=config.robot_urdf, exo_urdf=config.robot_urdf,

@@ -1,6 +1,6 @@
 """``python -m tools.fidelity DATASET_DIR CONVERTED_DATASET [--out outputs/fidelity.json]``: the fidelity table.
 
-Writes the metrics (:meth:`fidelity.metrics.FidelityAccumulator.summary`) with ``met`` (target key ->
+Writes the metrics (:meth:`tools.fidelity.metrics.FidelityAccumulator.summary`) with ``met`` (target key ->
 bool, null without a value) and ``episodes``. ``psnr_region_db`` is the PSNR where the human/exoskeleton
 was and the robot is not (the former ``psnr_inpaint_db``); the former ``psnr_region_db`` (the whole
 human/exoskeleton region) is ``psnr_human_db``. Several scenes in one file, converting first where needed:
@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m tools.fidelity", description=__doc__)
     parser.add_argument("dataset_dir", type=Path, help="the source dataset folder (with ground_truth/)")
     parser.add_argument("converted", type=Path, help="the converted LeRobot dataset")
-    parser.add_argument("--out", type=Path, default=Path("outputs") / "tools.fidelity.json")
+    parser.add_argument("--out", type=Path, default=Path("outputs") / "fidelity.json")
     parser.add_argument("--max-episodes", type=int, default=None)
     args = parser.parse_args(argv)
     try:

@@ -28,38 +28,34 @@ from tools.fidelity.metrics import FidelityAccumulator
 
 def run(dataset_dir: Path, out_dir: Path, episodes: int | None, visual_cfg: Any) -> dict[str, Any]:
     """Ingest, adapt and evaluate; returns the JSON-able report."""
-    from schemas.calibration import load_calibration
-    from schemas.config import DatasetPaths, load_dataset_config
-    from stages.depth_adapt import reference_scene
-    from stages.ingest import ingest_episode, read_reference, robot_joint_lower_rad, scan_episodes
-    from stages.visual import Profile, visual_episode
+    from pipeline.episode import episode_context, run_episode_stages, scan_sources
+    from pipeline.registry import adapt_ingested
+    from pipeline.resources import reference_scene
+    from schemas.config import DatasetPaths
+    from stages.visual import Profile
 
+    ctx = episode_context(dataset_dir)
     paths = DatasetPaths(Path(dataset_dir))
-    config = load_dataset_config(paths.dataset_yaml)
-    calibration = load_calibration(paths.calibration_yaml)
-    lower = robot_joint_lower_rad(config)
-    reference = None
+    config = ctx.config
     t0 = time.perf_counter()
-    if paths.reference_mcap is not None:
-        depth, rgb = read_reference(paths.reference_mcap, with_color=True)
-        reference = reference_scene(depth, rgb)
+    reference = reference_scene(ctx)
     t_ref = time.perf_counter() - t0
-    spans = [s for f in paths.recordings() for s in scan_episodes(f)]
+    sources = list(scan_sources(ctx))
     gt_files = ground_truth_files(paths.root) if paths.ground_truth_dir.is_dir() else []
     legends = case_legends(paths.root)
     total = FidelityAccumulator(human_legend=legends[0], object_legend=legends[1])
     profile = Profile()
     per_episode = []
     wall = 0.0
-    for k, span in enumerate(spans[:episodes]):
+    for k, source in enumerate(sources[:episodes]):
         t0 = time.perf_counter()
-        ep = ingest_episode(span, config, calibration, lower)
+        ep = run_episode_stages(ctx, source, upto="ingest")["ingest"]
         t_ingest = time.perf_counter() - t0
         qa = EpisodeQA(out_dir, f"episode_{k:03d}", fps=config.fps or 10.0, n_frames=ep.n_frames)
         on_frame = qa.callback(ep.rgb)
         ep_prof = Profile()
         t0 = time.perf_counter()
-        vis = visual_episode(ep, config, calibration, reference, visual_cfg, profile=ep_prof, on_frame=on_frame)
+        vis = adapt_ingested(ctx, ep, visual_cfg, reference, profile=ep_prof, on_frame=on_frame)
         t_vis = time.perf_counter() - t0
         t0 = time.perf_counter()
         qa.close()

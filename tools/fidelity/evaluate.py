@@ -7,7 +7,7 @@ with ``joints`` (N, 8 * arms), ``robot_rgb`` (N, H, W, 3), ``robot_depth_mm`` (N
 uint8 codes named by ``ground_truth/info.json`` ``human_cases`` / ``object_cases`` (name -> code), which
 give ``human_left_frac`` / ``object_kept_frac`` and the per-case table (null without them). The converted
 dataset's depth video is decoded with its colour, so ``object_kept_frac`` can judge an object pixel by its
-depth too (:mod:`fidelity.metrics`).
+depth too (:mod:`tools.fidelity.metrics`).
 
 Matching: converted episode ``i`` is the ``i``-th ground-truth episode that has frames (filtering
 may drop episodes; then they are matched by joints instead). Within an episode, converted frames are
@@ -143,14 +143,16 @@ class RecordedInput:
         self._episode: tuple[int, dict[int, int], np.ndarray] | None = None
 
     def _open(self) -> list[Any]:
+        from kinematics.chain import arm_joint_lower_rad
         from schemas.calibration import load_calibration
         from schemas.config import DatasetPaths, load_dataset_config
-        from stages.ingest import robot_joint_lower_rad, scan_episodes
+        from stages.ingest import scan_episodes
 
         paths = DatasetPaths(self._dir)
         self._config = load_dataset_config(paths.dataset_yaml)
         self._calibration = load_calibration(paths.calibration_yaml)
-        self._lower = robot_joint_lower_rad(self._config)
+        self._lower = arm_joint_lower_rad(self._config.robot_urdf,
+                                          {a: s.joints for a, s in self._config.arms.items()})
         return [span for f in paths.recordings() for span in scan_episodes(f)]
 
     def frame(self, episode: int, stamp_ns: int) -> np.ndarray | None:

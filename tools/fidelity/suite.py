@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scene", nargs=3, action="append", metavar=("NAME", "DATASET_DIR", "CONVERTED"),
                         help="a scene to evaluate (repeatable; default: the default and hard samples)")
-    parser.add_argument("--out", type=Path, default=Path("outputs") / "tools.fidelity.json")
+    parser.add_argument("--out", type=Path, default=Path("outputs") / "fidelity.json")
     parser.add_argument("--workers", type=int, default=None, help="conversion workers (pipeline adapt --workers)")
     parser.add_argument("--max-episodes", type=int, default=None)
     parser.add_argument("--no-convert", action="store_true", help="fail instead of converting a missing dataset")

@@ -47,6 +47,7 @@ from tools.sample import encoders, human, sensors, timing
 from tools.sample.generate import ARM_JOINTS, EXO_URDF, IMAGE_LATENCY_NS, JOINT_LATENCY_NS, SampleGenerator
 from tools.sample.io import write_yaml
 from tools.sample.motion import SEED_Q_RAD, KeyTrack
+from tools.sample.seeds import seeded_rng
 from tools.sample.shapes import invert
 
 _RNG_BOARD, _RNG_JIG, _RNG_PLAY, _RNG_PLAY_FRAME, _RNG_BOARD_FRAME = range(100, 105)
@@ -63,10 +64,6 @@ PLAY_AMPLITUDE_RAD = np.array([0.55, 0.35, 0.6, 0.45, 0.8, 0.5, 1.0])
 INJECTED_TRANSLATION_M = 0.020
 INJECTED_ROTATION_RAD = np.radians(2.0)
 INJECTED_JIG_RAD = np.radians(2.0)
-
-
-def _rng(seed: int, purpose: int, *key: int) -> np.random.Generator:
-    return np.random.default_rng([seed, purpose, *key])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -154,7 +151,7 @@ def write_calibration_session(dataset_dir: str | Path, seed: int | None = None, 
 
     # -- the injected errors -------------------------------------------------------------------
     T_world_marker = board_pose_world(invert(scene.T_camera_world))
-    brng = _rng(seed, _RNG_BOARD)
+    brng = seeded_rng(seed, _RNG_BOARD)
     T_base_marker_true, T_base_marker_nominal, injected = {}, {}, {}
     for arm in arms:
         T_bm = invert(scene.T_world_base[arm]) @ T_world_marker
@@ -162,7 +159,7 @@ def write_calibration_session(dataset_dir: str | Path, seed: int | None = None, 
         T_base_marker_true[arm] = T_bm
         T_base_marker_nominal[arm] = invert(E) @ T_bm
         injected[arm] = {"T_base_marker_true": T_bm.tolist(), "error_in_base_frame": E.tolist()}
-    jrng = _rng(seed, _RNG_JIG)
+    jrng = seeded_rng(seed, _RNG_JIG)
     jig_q = {arm: jrng.choice([-1.0, 1.0], 7) * INJECTED_JIG_RAD for arm in arms}
     for arm in arms:
         injected[arm]["jig_joints_rad"] = jig_q[arm].tolist()
@@ -187,10 +184,10 @@ def write_calibration_session(dataset_dir: str | Path, seed: int | None = None, 
     normal_board = np.where(on_board[..., None], -n.astype(np.float32), clean.normal_camera)
     t0 = timing.SESSION_START_NS - int(600e9)
     stamps = timing.jittered_stamps_ns(t0, t0 + int((board_frames - 0.5) / timing.CAMERA_RATE_HZ * 1e9),
-                                       timing.CAMERA_RATE_HZ, timing.CAMERA_JITTER_S, _rng(seed, _RNG_BOARD, 1))
+                                       timing.CAMERA_RATE_HZ, timing.CAMERA_JITTER_S, seeded_rng(seed, _RNG_BOARD, 1))
     with RecordingWriter(out / "board.mcap", encoding="cdr") as w:
         for i, stamp in enumerate(stamps):
-            frng = _rng(seed, _RNG_BOARD_FRAME, i)
+            frng = seeded_rng(seed, _RNG_BOARD_FRAME, i)
             rgb = sensors.add_rgb_noise(rgb_board, gen.noise, frng)
             depth = sensors.add_depth_noise(depth_board, normal_board, intr.K, gen.noise, frng)
             log = int(stamp) + IMAGE_LATENCY_NS
@@ -202,8 +199,8 @@ def write_calibration_session(dataset_dir: str | Path, seed: int | None = None, 
     # -- zero-pose capture: encoders only, 2 s in the jig, a hand's tremor of millidegrees ------
     t0 = timing.SESSION_START_NS - int(500e9)
     zero_ns = timing.jittered_stamps_ns(t0, t0 + int(ZERO_POSE_S * 1e9), timing.ENCODER_RATE_HZ,
-                                        timing.ENCODER_JITTER_S, _rng(seed, _RNG_JIG, 1))
-    trng = _rng(seed, _RNG_JIG, 2)
+                                        timing.ENCODER_JITTER_S, seeded_rng(seed, _RNG_JIG, 1))
+    trng = seeded_rng(seed, _RNG_JIG, 2)
     with RecordingWriter(out / "zero_pose.mcap", encoding="cdr") as w:
         for stamp in zero_ns:
             q = {arm: jig_q[arm] + trng.normal(0.0, 2e-5, 7) for arm in arms}
@@ -211,7 +208,7 @@ def write_calibration_session(dataset_dir: str | Path, seed: int | None = None, 
             w.write_joints(int(stamp), names, row, log_time_ns=int(stamp) + JOINT_LATENCY_NS)
 
     # -- play recording ------------------------------------------------------------------------
-    prng = _rng(seed, _RNG_PLAY)
+    prng = seeded_rng(seed, _RNG_PLAY)
     n_keys = int(np.ceil(play_s / PLAY_KEY_S)) + 1
     tracks, widths = {}, {}
     for arm in arms:
@@ -221,9 +218,9 @@ def write_calibration_session(dataset_dir: str | Path, seed: int | None = None, 
     t0 = timing.SESSION_START_NS - int(400e9)
     lead = int(0.15e9)
     cam_ns = timing.jittered_stamps_ns(t0 + lead, t0 + lead + int(play_s * 1e9), timing.CAMERA_RATE_HZ,
-                                       timing.CAMERA_JITTER_S, _rng(seed, _RNG_PLAY, 1))
+                                       timing.CAMERA_JITTER_S, seeded_rng(seed, _RNG_PLAY, 1))
     enc_ns = timing.jittered_stamps_ns(t0, t0 + 2 * lead + int(play_s * 1e9), timing.ENCODER_RATE_HZ,
-                                       timing.ENCODER_JITTER_S, _rng(seed, _RNG_PLAY, 2))
+                                       timing.ENCODER_JITTER_S, seeded_rng(seed, _RNG_PLAY, 2))
 
     def t_of(ns: np.ndarray) -> np.ndarray:
         return np.clip((np.asarray(ns) - t0 - lead) / 1e9, 0.0, play_s)
@@ -256,7 +253,7 @@ def write_calibration_session(dataset_dir: str | Path, seed: int | None = None, 
             exo = exo_rc.render(np.concatenate(slot_T))
             visible = exo.mask & (np.abs(exo.depth_m - rec.depth_m) < 1e-3)
             write_mask(out / "masks" / f"{int(cam_ns[i])}.png", visible, rec.human_mask & ~visible)
-            frng = _rng(seed, _RNG_PLAY_FRAME, i)
+            frng = seeded_rng(seed, _RNG_PLAY_FRAME, i)
             rgb = sensors.add_rgb_noise(rec.rgb, gen.noise, frng)
             depth = sensors.add_depth_noise(rec.depth_m, rec.normal_camera, intr.K, gen.noise, frng)
             w.write_color_compressed(int(cam_ns[i]), rgb, fmt="jpeg", jpeg_quality=sensors.JPEG_QUALITY,

@@ -12,9 +12,12 @@ JSON with PNG; the reference is JSON with bgr8 and 16UC1. Everything is drawn fr
 generators keyed by purpose (scene, calibration, episode k, file k, frame k), so one seed gives
 the same bytes on every run.
 
-``hard=True`` (``--hard``) adds the cases of :mod:`sample.hard` (border hand, torso and head, loose
+``hard=True`` (``--hard``) adds the cases of :mod:`tools.sample.hard` (border hand, torso and head, loose
 sleeves, a pushed box, scene-like colours) and :data:`sensors.HARD_SENSOR`; the default sample's
 recordings are unchanged by it, its ground truth gains only the per-pixel case keys.
+
+``mode="teleop"`` (:func:`generate_teleop`) writes the same tasks in the robot domain as a LeRobot
+dataset instead.
 """
 
 from __future__ import annotations
@@ -35,7 +38,9 @@ from kinematics.descriptions.build import TCP_Z_M
 from kinematics.mapping import rotation_to_6d
 from recording.writer import RecordingWriter
 from schemas.calibration import ArmCalibration, Calibration
+from schemas.config import robot_type_of
 from schemas.recording import encoder_joint_names
+from stages.write import LeRobotWriter, WriteEpisode, airexo_metadata
 from tools.sample import encoders, human, sensors, timing
 from tools.sample import hard as hard_cases
 from tools.sample.ik import FastArmFk
@@ -43,6 +48,7 @@ from tools.sample.io import save_npz, write_yaml
 from tools.sample.motion import EpisodePlan, min_jerk, plan_episode
 from tools.sample.render_frames import DomainFrame, SampleRenderer
 from tools.sample.scene import TASK_TEXT, Scene, build_scene
+from tools.sample.seeds import seeded_rng
 
 ROBOT_URDF = "builtin:rizon4"
 EXO_URDF = "builtin:airexo2"
@@ -60,6 +66,8 @@ ENCODER_LEAD_S = 0.15
 MARKER_MARGIN_S = 0.03
 """``/episode`` start is sent this long before an episode's first frame, stop this long after its last."""
 REFERENCE_FRAMES = 6
+TELEOP_REPO_ID = "local/airexo2_sample_teleop"
+"""``repo_id`` of the ``mode="teleop"`` LeRobot dataset."""
 
 # Transport latency: log time = header stamp + this (readers must use header stamps).
 IMAGE_LATENCY_NS = 9_000_000
@@ -67,6 +75,7 @@ JOINT_LATENCY_NS = 1_200_000
 
 # Purposes of the seeded generators (the second entry of each seed sequence).
 _RNG_SCENE, _RNG_CALIB, _RNG_EPISODE, _RNG_FILE, _RNG_FRAME, _RNG_REFERENCE, _RNG_HARD = range(7)
+_RNG_TELEOP = 100
 
 HELD_NEAR_PX = 2
 """A held object "meets" a person in the picture when their pixels are within this distance."""
@@ -134,10 +143,6 @@ class SampleSummary:
     seconds: float = 0.0
 
 
-def _rng(seed: int, purpose: int, *key: int) -> np.random.Generator:
-    return np.random.default_rng([seed, purpose, *key])
-
-
 def _pretty(name: str) -> str:
     return name.replace("_", " ")
 
@@ -186,17 +191,18 @@ def plan_files(scene: Scene, fks: dict[str, FastArmFk], seed: int, n_episodes: i
     files: list[FilePlan] = []
     t_session_ns = timing.SESSION_START_NS
     for f, group in enumerate(groups):
-        frng = _rng(seed, _RNG_FILE, f)
+        frng = seeded_rng(seed, _RNG_FILE, f)
         markers = len(group) > 1
         slots = []
         # Marker files run a little before, between and after their episodes (frames the pipeline drops).
         t = ENCODER_LEAD_S + (frng.uniform(0.5, 0.9) if markers else 0.0)
         for k in group:
-            erng = _rng(seed, _RNG_EPISODE, k)
+            erng = seeded_rng(seed, _RNG_EPISODE, k)
             plan = plan_episode(scene, fks, float(erng.uniform(lo, hi)), short, erng)
             left, right = (_pretty(plan.grasped[a]) for a in ("left", "right"))
             task = f"put the {left} and the {right} into the basket" if markers else TASK_TEXT
-            hard_ep = hard_cases.plan_hard_episode(scene, plan.duration_s, _rng(seed, _RNG_HARD, k)) if hard else None
+            hard_ep = (hard_cases.plan_hard_episode(scene, plan.duration_s, seeded_rng(seed, _RNG_HARD, k)) if hard
+                       else None)
             slots.append(EpisodeSlot(index=k, plan=plan, start_s=t, task=task, hard=hard_ep))
             t = slots[-1].end_s + (frng.uniform(1.0, 1.4) if markers else 0.0)
         camera_start = ENCODER_LEAD_S
@@ -382,10 +388,10 @@ class SampleGenerator:
         self.hard = hard
         self.sensor = sensors.HARD_SENSOR if hard else sensors.DEFAULT_SENSOR
         self.torso_phase = 0.0  # breathing phase of the hard sample's torso
-        self.scene = build_scene(_rng(seed, _RNG_SCENE))
+        self.scene = build_scene(seeded_rng(seed, _RNG_SCENE))
         if hard:
             # Its own generator: the default scene's draws (and so its layout) stay as they are.
-            hrng = _rng(seed, _RNG_HARD)
+            hrng = seeded_rng(seed, _RNG_HARD)
             self.scene = hard_cases.with_pushed_object(self.scene, hrng)
             self.torso_phase = float(hrng.uniform(0.0, 2 * np.pi))
         self.robot_urdf = str(resolve_urdf(ROBOT_URDF))
@@ -396,13 +402,13 @@ class SampleGenerator:
         self.kin = ArmKinematics(self.robot_urdf, ARM_JOINTS, tcp_link=TCP_LINK, tcp_offset_m=TCP_OFFSET_M)
         self.calibration: Calibration | None = None
         self.renderer = SampleRenderer(self.scene, self.robot_urdf, self.exo_urdf, hard=hard)
-        self.noise = sensors.NoisePool(_rng(seed, _RNG_FRAME))
+        self.noise = sensors.NoisePool(seeded_rng(seed, _RNG_FRAME))
 
     def calibrate(self, files: list[FilePlan]) -> Calibration:
         """Draw the session's true calibration; encoder seams are placed near the first episode's home pose."""
         first = files[0].slots[0].plan
         q_home = {arm: first.arms[arm].q(np.zeros(1))[0] for arm in self.arms}
-        self.calibration = make_calibration(self.scene, q_home, _rng(self.seed, _RNG_CALIB))
+        self.calibration = make_calibration(self.scene, q_home, seeded_rng(self.seed, _RNG_CALIB))
         return self.calibration
 
     # -- per-frame pieces ------------------------------------------------------------------------
@@ -447,7 +453,7 @@ class SampleGenerator:
         Compressing the ground truth takes about as long as rendering it; zlib releases the GIL,
         so a saver thread overlaps it with the next frames. Returns the futures of the summaries.
         """
-        frng = _rng(self.seed, _RNG_FILE, 1000 + fp.index)
+        frng = seeded_rng(self.seed, _RNG_FILE, 1000 + fp.index)
         cam_ns = timing.jittered_stamps_ns(fp.t0_ns + int(fp.camera_start_s * 1e9),
                                            fp.t0_ns + int(fp.camera_end_s * 1e9), timing.CAMERA_RATE_HZ,
                                            timing.CAMERA_JITTER_S, frng)
@@ -515,7 +521,7 @@ class SampleGenerator:
         # recorded frame (the renderer is thread-safe; ray casting and numpy release the GIL).
         robot_job = render_pool.submit(self.renderer.render_robot, objs, lp) if in_spans else None
         rec = self.renderer.render_recorded(objs, lp, hp, extra)
-        nrng = _rng(self.seed, _RNG_FRAME, fp.index, i)
+        nrng = seeded_rng(self.seed, _RNG_FRAME, fp.index, i)
         rgb, depth = sensors.degrade(rec.rgb, rec.depth_m, rec.normal_camera, self.scene.intrinsics.K, self.noise,
                                      nrng, self.sensor)
         writer.frame(int(cam_ns[i]), rgb, depth)
@@ -556,7 +562,7 @@ class SampleGenerator:
 
     def write_reference(self, path: Path) -> None:
         """The empty workspace (toys at rest; no operator, no exoskeleton, no robot), a few frames."""
-        rrng = _rng(self.seed, _RNG_REFERENCE)
+        rrng = seeded_rng(self.seed, _RNG_REFERENCE)
         t0 = timing.SESSION_START_NS - int(60e9)
         stamps = timing.jittered_stamps_ns(t0, t0 + int((REFERENCE_FRAMES - 0.5) / timing.CAMERA_RATE_HZ * 1e9),
                                            timing.CAMERA_RATE_HZ, timing.CAMERA_JITTER_S, rrng)
@@ -564,7 +570,7 @@ class SampleGenerator:
         writer = _Writer(path, REFERENCE_VARIANT, self.scene)
         try:
             for i, stamp in enumerate(stamps):
-                nrng = _rng(self.seed, _RNG_REFERENCE, i)
+                nrng = seeded_rng(self.seed, _RNG_REFERENCE, i)
                 rgb, depth = sensors.degrade(clean.rgb, clean.depth_m, clean.normal_camera, self.scene.intrinsics.K,
                                              self.noise, nrng, self.sensor)
                 writer.frame(int(stamp), rgb, depth)
@@ -592,7 +598,7 @@ def generate_sample(out_dir: str | Path, seed: int = 0, n_episodes: int | None =
     (2 when short). ``mode="teleop"`` writes the same tasks in the robot domain as a LeRobot dataset.
     ``ideal_encoders``: readings not rounded to the rig's 12-bit ticks (everything else unchanged), so
     the pipeline's own accuracy can be tested below the quantisation bound. ``hard``: the hard
-    cases of :mod:`sample.hard` and :data:`sensors.HARD_SENSOR` (in both modes).
+    cases of :mod:`tools.sample.hard` and :data:`sensors.HARD_SENSOR` (in both modes).
     """
     t_start = time.perf_counter()
     out = Path(out_dir)
@@ -600,8 +606,6 @@ def generate_sample(out_dir: str | Path, seed: int = 0, n_episodes: int | None =
     if n < 1:
         raise ValueError("need at least one episode")
     if mode == "teleop":
-        from tools.sample.teleop import generate_teleop
-
         return generate_teleop(out, seed=seed, n_episodes=n, short=short, hard=hard)
     gen = SampleGenerator(seed, quantize_encoders=not ideal_encoders, hard=hard)
     files = plan_files(gen.scene, gen.fks, seed, n, short, hard=hard)
@@ -676,3 +680,71 @@ def generate_sample(out_dir: str | Path, seed: int = 0, n_episodes: int | None =
     (gt_dir / "info.json").write_text(json.dumps(info, indent=2) + "\n")
     summary.seconds = time.perf_counter() - t_start
     return summary
+
+
+def generate_teleop(out: Path, seed: int = 0, n_episodes: int = 3, short: bool = False,
+                    hard: bool = False) -> SampleSummary:
+    """``mode="teleop"``: the sample's tasks as if teleoperated on the real robot, as a LeRobot dataset at ``out``.
+
+    ``out`` must not exist yet (LeRobot creates it). Same seed, same session: the scene, calibration
+    and episode motions are those of the recorded sample (episode k here is episode k there), but
+    the camera sees the robot itself (no operator, no exoskeleton), so this is the robot-domain
+    dataset an adapted sample should resemble. Frames are rendered on the uniform ``fps`` grid
+    (LeRobot's timeline), with the same colour and depth sensor model as the recordings; state and
+    joints come from the true joints, as a robot's own encoders would give them. Written with
+    ``stages.write.LeRobotWriter`` (video RGB, native depth). ``hard=True``: the hard sample's robot
+    domain (the pushed box on its path, held toys, the hard sensor model with blur and flying
+    pixels; no people, since the robot replaces them all).
+    """
+    t_start = time.perf_counter()
+    out = Path(out)
+    if out.exists():
+        raise FileExistsError(f"{out} exists; the teleop dataset is written to a new folder")
+    gen = SampleGenerator(seed, hard=hard)
+    files = plan_files(gen.scene, gen.fks, seed, n_episodes, short, hard=hard)
+    calibration = gen.calibrate(files)
+    fps = int(round(timing.CAMERA_RATE_HZ))
+    intr = gen.scene.intrinsics
+    slots = [(fp, slot) for fp in files for slot in fp.slots]
+    max_frames = max(int(slot.plan.duration_s * fps) + 1 for _, slot in slots)
+    summary = SampleSummary(out_dir=out, recordings=[])
+    with LeRobotWriter(out, repo_id=TELEOP_REPO_ID, fps=fps, arms=gen.arms, height=intr.height, width=intr.width,
+                       max_episode_frames=max_frames, robot_type=robot_type_of(ROBOT_URDF)) as writer:
+        for fp, slot in slots:
+            t = slot.start_s + np.arange(int(slot.plan.duration_s * fps) + 1) / fps
+            links, truth = gen.link_poses(fp, t)
+            n = len(t)
+            rgb = np.empty((n, intr.height, intr.width, 3), np.uint8)
+            depth = np.empty((n, intr.height, intr.width), np.uint16)
+            state = np.empty((n, 10 * len(gen.arms)), np.float32)
+            joints = np.empty((n, 8 * len(gen.arms)), np.float32)
+            for i in range(n):
+                lp = {arm: {name: T[i] for name, T in links[arm].items()} for arm in gen.arms}
+                frame = gen.renderer.render_robot(object_poses(gen.scene, slot, gen.fks, float(t[i])), lp)
+                nrng = seeded_rng(seed, _RNG_TELEOP, slot.index, i)
+                rgb[i], depth_m = sensors.degrade(frame.rgb, frame.depth_m, frame.normal_camera, intr.K, gen.noise,
+                                                  nrng, gen.sensor)
+                depth[i] = sensors.depth_to_16uc1(depth_m)
+                state[i], joints[i] = gen.state_rows(truth, i)
+            label = f"teleop#{slot.index}"
+            writer.add_episode(WriteEpisode(label=label, task=slot.task, rgb=rgb, depth_mm=depth, state=state,
+                                            joints=joints))
+            summary.episodes.append({"index": slot.index, "file": None, "source": label, "task": slot.task,
+                                     "frames": n, "duration_s": round((n - 1) / fps, 3)})
+        config = {"generator": "python -m tools.sample --mode teleop", "seed": seed, "episodes": n_episodes,
+                  "short": short}
+        if hard:  # only then: the default dataset's metadata stays byte for byte what it was
+            config |= {"hard": True, "sensor_model": gen.sensor.describe()}
+        provenance = {"inputs": {}, "config": config, "project_version": _project_version()}
+        writer.finalize(airexo_metadata(intr, calibration, gen.arms, provenance))
+    summary.seconds = time.perf_counter() - t_start
+    return summary
+
+
+def _project_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("airexo-adapt")
+    except PackageNotFoundError:
+        return "unknown"

@@ -22,7 +22,7 @@ no exoskeleton). The robot's geometry is exactly the URDF's at the recorded join
 overlaps it pixel for pixel), while its look is deliberately not our renderer's: brushed silver
 shells with a per-link tint, bronze anodised joint rings, environment reflections and sharp
 highlights (:class:`RealLook`), instead of the URDF's flat white/dark Lambertian colours.
-Sensor model, clocks and MCAP writer are the sample's (``sample.sensors``, ``sample.timing``,
+Sensor model, clocks and MCAP writer are the sample's (``tools.sample.sensors``, ``tools.sample.timing``,
 ``recording.writer``); one seed gives the same bytes on every run.
 """
 
@@ -54,13 +54,13 @@ from tools.sample.generate import (
     ROBOT_URDF,
     TCP_LINK,
     TCP_OFFSET_M,
-    _rng,
     dataset_yaml,
 )
 from tools.sample.io import save_npz, write_yaml
 from tools.sample.motion import SEED_Q_RAD, KeyTrack
 from tools.sample.render_frames import _texture, add_urdf_merged
 from tools.sample.scene import Scene, build_scene
+from tools.sample.seeds import seeded_rng
 from tools.sample.shapes import invert
 
 PLAY_TASK = "robot play"
@@ -285,8 +285,11 @@ class RealLook:
 # -- rendering -------------------------------------------------------------------------------------
 
 @dataclass
-class PlayFrame:
-    """One clean frame: real-look colour, z-depth, normals, visible robot pixels."""
+class RealLookFrame:
+    """One clean (noise-free) render of the robot play scene: real-look colour, z-depth, normals, robot pixels.
+
+    Not :class:`calibrate.refine.PlayFrame` (an observed sample of an exoskeleton play recording).
+    """
 
     rgb: np.ndarray  # (H, W, 3) uint8
     depth_m: np.ndarray  # (H, W) float32, 0 = nothing
@@ -348,7 +351,7 @@ class PlayRenderer:
         rays = np.stack([(us - K[0, 2]) / K[0, 0], (vs - K[1, 2]) / K[1, 1], np.ones((h, w))], axis=-1)
         self._rays = rays.reshape(-1, 3).astype(np.float32)
 
-    def render(self, link_poses: dict[str, dict[str, np.ndarray]]) -> PlayFrame:
+    def render(self, link_poses: dict[str, dict[str, np.ndarray]]) -> RealLookFrame:
         """Both arms at ``link_poses[arm]`` (T_base_link per link) over the empty workspace."""
         poses: dict[int, np.ndarray] = {}
         for arm in self.scene.arms:
@@ -375,7 +378,7 @@ class PlayRenderer:
                               axis=1)
             tint = np.where(shell[:, None], self._shell_tint[pid], self._other_tint[pid])
             rgb.reshape(-1, 3)[sel] = self.look.shade(d, rob.normal_camera.reshape(-1, 3)[sel], across, tint, shell)
-        return PlayFrame(rgb=rgb, depth_m=depth, normal_camera=normal, robot_mask=front)
+        return RealLookFrame(rgb=rgb, depth_m=depth, normal_camera=normal, robot_mask=front)
 
 
 # -- files -----------------------------------------------------------------------------------------
@@ -400,14 +403,14 @@ def generate_play(out: Path, seed: int = 0, short: bool = False) -> dict:
     """
     t_start = time.perf_counter()
     out = Path(out)
-    scene = build_scene(_rng(seed, _RNG_SCENE))  # the sample's scene: same camera, mounts, calibration
+    scene = build_scene(seeded_rng(seed, _RNG_SCENE))  # the sample's scene: same camera, mounts, calibration
     arms = scene.arms
     robot_urdf = str(resolve_urdf(ROBOT_URDF))
     kin = ArmKinematics(robot_urdf, ARM_JOINTS, tcp_link=TCP_LINK, tcp_offset_m=TCP_OFFSET_M)
     play_s = SHORT_PLAY_S if short else PLAY_S
-    motions = plan_play(scene, kin, play_s, _rng(seed, _RNG_PLAY_KEYS))
-    renderer = PlayRenderer(scene, robot_urdf, RealLook(scene.T_camera_world, _rng(seed, _RNG_PLAY_LOOK)))
-    noise = sensors.NoisePool(_rng(seed, _RNG_PLAY_FRAME))
+    motions = plan_play(scene, kin, play_s, seeded_rng(seed, _RNG_PLAY_KEYS))
+    renderer = PlayRenderer(scene, robot_urdf, RealLook(scene.T_camera_world, seeded_rng(seed, _RNG_PLAY_LOOK)))
+    noise = sensors.NoisePool(seeded_rng(seed, _RNG_PLAY_FRAME))
     calibration = play_calibration(scene)
 
     (out / "recordings").mkdir(parents=True, exist_ok=True)
@@ -423,7 +426,7 @@ def generate_play(out: Path, seed: int = 0, short: bool = False) -> dict:
                header="The robot's own calibration: the sample's true camera pose; joint readings are joint angles.")
 
     # Clocks: the camera and the robot's joint states, each with its own jitter; stamps are sampling times.
-    clock = _rng(seed, _RNG_PLAY_CLOCK)
+    clock = seeded_rng(seed, _RNG_PLAY_CLOCK)
     lead_ns = int(ENCODER_LEAD_S * 1e9)
     t0 = PLAY_T0_NS
     cam_ns = timing.jittered_stamps_ns(t0 + lead_ns, t0 + lead_ns + int(play_s * 1e9), timing.CAMERA_RATE_HZ,
@@ -432,7 +435,7 @@ def generate_play(out: Path, seed: int = 0, short: bool = False) -> dict:
                                        timing.ENCODER_JITTER_S, clock)
     cam_t = (cam_ns - t0 - lead_ns) / 1e9  # play time of each colour frame
     enc_t = (enc_ns - t0 - lead_ns) / 1e9
-    jrng = _rng(seed, _RNG_PLAY_JOINT_NOISE)
+    jrng = seeded_rng(seed, _RNG_PLAY_JOINT_NOISE)
     readings = []
     for arm in arms:
         q = motions[arm].q(enc_t) + jrng.normal(0.0, ROBOT_JOINT_NOISE_RAD, (len(enc_t), 7))
@@ -450,7 +453,7 @@ def generate_play(out: Path, seed: int = 0, short: bool = False) -> dict:
     masks = np.zeros((len(cam_ns), scene.intrinsics.height, scene.intrinsics.width), bool)
     recording = out / "recordings" / RECORDING_NAME
 
-    def render(i: int) -> PlayFrame:
+    def render(i: int) -> RealLookFrame:
         return renderer.render({arm: {name: T[i] for name, T in links[arm].items()} for arm in arms})
 
     # Frame i + 1 renders in a second thread while this one degrades, encodes and writes frame i
@@ -464,7 +467,7 @@ def generate_play(out: Path, seed: int = 0, short: bool = False) -> dict:
             frame = job.result()
             if i + 1 < len(cam_ns):
                 job = pool.submit(render, i + 1)
-            nrng = _rng(seed, _RNG_PLAY_FRAME, i)
+            nrng = seeded_rng(seed, _RNG_PLAY_FRAME, i)
             rgb = sensors.add_rgb_noise(frame.rgb, noise, nrng)
             depth = sensors.add_depth_noise(frame.depth_m, frame.normal_camera, scene.intrinsics.K, noise, nrng)
             _write_frame(w, int(cam_ns[i]), rgb, depth, scene)
@@ -472,13 +475,13 @@ def generate_play(out: Path, seed: int = 0, short: bool = False) -> dict:
 
     # The empty workspace without the robot (the contract's optional reference), a few frames.
     bg = renderer.background
-    rrng = _rng(seed, _RNG_PLAY_REFERENCE)
+    rrng = seeded_rng(seed, _RNG_PLAY_REFERENCE)
     r0 = t0 - int(30e9)
     ref_ns = timing.jittered_stamps_ns(r0, r0 + int((REFERENCE_FRAMES - 0.5) / timing.CAMERA_RATE_HZ * 1e9),
                                        timing.CAMERA_RATE_HZ, timing.CAMERA_JITTER_S, rrng)
     with RecordingWriter(out / "reference.mcap", encoding="cdr") as w:
         for i, stamp in enumerate(ref_ns):
-            frng = _rng(seed, _RNG_PLAY_REFERENCE, i)
+            frng = seeded_rng(seed, _RNG_PLAY_REFERENCE, i)
             _write_frame(w, int(stamp), sensors.add_rgb_noise(bg.rgb, noise, frng),
                          sensors.add_depth_noise(bg.depth_m, bg.normal_camera, scene.intrinsics.K, noise, frng), scene)
 

@@ -7,7 +7,7 @@ adapt``. It exists to show that a policy learns (``make rise2-learning``): in ev
 for, grasps and lifts its one toy (left: the red block, right: the yellow block), and each toy stands on a
 pedestal whose position on the table (x, y within +-8 cm) and height (1-7 cm) are drawn per episode, so the
 grasp pose depends on the toy's 3-D position. Everything else is the default sample's machinery
-(:class:`sample.generate.SampleGenerator`: kinematics, renderer, sensor model, encoders, MCAP variants),
+(:class:`tools.sample.generate.SampleGenerator`: kinematics, renderer, sensor model, encoders, MCAP variants),
 at half resolution (320x180) and with the ~3 s episodes of ``--short`` so that 30+ episodes are written
 and converted in minutes.
 """
@@ -40,6 +40,7 @@ from tools.sample.io import write_yaml
 from tools.sample.motion import plan_episode
 from tools.sample.render_frames import SampleRenderer
 from tools.sample.scene import Scene, SceneObject
+from tools.sample.seeds import seeded_rng
 
 REACH_TASK_TEXT = "pick up the red block and the yellow block"
 DEFAULT_REACH_EPISODES = 36
@@ -119,7 +120,7 @@ def generate_reach_task(out_dir: str | Path, seed: int = 0, n_episodes: int = DE
     layouts: list[dict] = []
     t_ns = timing.SESSION_START_NS
     for k in range(n_episodes):
-        rng = np.random.default_rng([seed, 7001, k])
+        rng = seeded_rng(seed, 7001, k)
         for _ in range(MAX_DRAWS):
             scene_k, layout = episode_scene(base, nominal, rng)
             try:

@@ -3,7 +3,7 @@
 Recorded (human) domain: workspace + toys + exoskeleton arms + operator's arms.
 Robot domain (ground truth, teleop): workspace + toys + robot arms.
 Reference: workspace + toys at rest.
-``hard=True`` adds the hard cases' human-domain parts (``sample.hard``) and their colours.
+``hard=True`` adds the hard cases' human-domain parts (``tools.sample.hard``) and their colours.
 
 The static workspace (table, floor, wall, mounts, basket) never moves, so it is rendered once and
 textured once; each frame renders only the moving parts and composites them over it by depth.

@@ -46,9 +46,21 @@ def transform_points(points: Tensor, R: Tensor, t: Tensor, centre: Tensor) -> Te
 
 
 def rot6d_rows_to_matrix(r6: Tensor) -> Tensor:
-    """(..., 6) first two rows of a rotation -> (..., 3, 3) (third row = row1 x row2; no re-orthonormalisation)."""
+    """(..., 6) first two rows of a rotation -> (..., 3, 3) (third row = row1 x row2; no re-orthonormalisation).
+
+    The plugin's torch form of the dataset's rot6d convention (``R[..., :2, :]`` row-major, as
+    airexo-adapt's ``kinematics.mapping.rotation_to_6d`` writes it; the plugin is its own distribution
+    and cannot import it). Not Gram-Schmidt on purpose: augmentation moves the recorded targets and
+    must not re-project them; :func:`lerobot_policy_rise2.evaluate.rot6d_to_matrix` is the numpy
+    projection of noisy predictions, and the two agree on rotations (tests/test_rise2_evaluate.py).
+    """
     a, b = r6[..., :3], r6[..., 3:6]
     return torch.stack([a, b, torch.linalg.cross(a, b)], dim=-2)
+
+
+def matrix_to_rot6d_rows(R: Tensor) -> Tensor:
+    """(..., 3, 3) rotations -> (..., 6): the first two rows, row-major (inverse of :func:`rot6d_rows_to_matrix`)."""
+    return R[..., :2, :].flatten(-2)
 
 
 def transform_actions(actions: Tensor, R: Tensor, t: Tensor, centre: Tensor) -> Tensor:
@@ -61,7 +73,7 @@ def transform_actions(actions: Tensor, R: Tensor, t: Tensor, centre: Tensor) -> 
     xyz = transform_points(a[..., :3], R, t, centre)
     rot = rot6d_rows_to_matrix(a[..., 3:9])  # (B, n, 3, 3)
     rot = R[:, None] @ rot
-    out = torch.cat([xyz, rot[..., :2, :].flatten(-2), a[..., 9:]], dim=-1)
+    out = torch.cat([xyz, matrix_to_rot6d_rows(rot), a[..., 9:]], dim=-1)
     return out.reshape(actions.shape)
 
 

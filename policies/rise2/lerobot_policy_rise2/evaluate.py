@@ -31,7 +31,13 @@ logger = logging.getLogger(__name__)
 
 
 def rot6d_to_matrix(r6: np.ndarray) -> np.ndarray:
-    """(..., 6) first two rows of R -> (..., 3, 3) via Gram-Schmidt (same convention as `rotation_to_6d`)."""
+    """(..., 6) first two rows of R -> (..., 3, 3) via Gram-Schmidt, third row = row1 x row2.
+
+    The dataset's rot6d convention (rows, as airexo-adapt's ``kinematics.mapping.rotation_to_6d`` writes
+    it; this plugin is a separate distribution and does not import it). Predictions are noisy, so they
+    are projected onto SO(3); the norms are clipped so that a zero prediction gives a finite error.
+    On rotations this equals the torch :func:`lerobot_policy_rise2.augmentation.rot6d_rows_to_matrix`.
+    """
     a, b = r6[..., :3], r6[..., 3:6]
     x = a / np.clip(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12, None)
     b = b - (x * b).sum(-1, keepdims=True) * x

@@ -10,7 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_policy_rise2.evaluate import action_errors, evaluate_checkpoint, ground_truth_chunk, load_episode_actions
+from lerobot_policy_rise2.augmentation import matrix_to_rot6d_rows, rot6d_rows_to_matrix
+from lerobot_policy_rise2.evaluate import (
+    action_errors,
+    evaluate_checkpoint,
+    ground_truth_chunk,
+    load_episode_actions,
+    rot6d_to_matrix,
+)
 from lerobot_policy_rise2.testing import tiny_config
 
 KEYS = ("translation_err_mm", "rotation_err_deg", "gripper_err_mm")
@@ -31,6 +38,26 @@ def test_action_errors_known_values():
     np.testing.assert_allclose(e["gripper_err_mm"][0], [2.0, 0.0], atol=1e-9)
     with pytest.raises(ValueError):
         action_errors(np.zeros((1, 7)), np.zeros((1, 7)))
+
+
+def test_rot6d_numpy_and_torch_forms_agree():
+    """evaluate's numpy Gram-Schmidt and augmentation's torch rows form read rot6d the same way."""
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(32, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    R = np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+    r6 = R[:, :2, :].reshape(-1, 6)  # the dataset's convention: first two rows
+    np.testing.assert_array_equal(matrix_to_rot6d_rows(torch.from_numpy(R)).numpy(), r6)
+    np.testing.assert_allclose(rot6d_to_matrix(r6), R, atol=1e-12)
+    np.testing.assert_allclose(rot6d_rows_to_matrix(torch.from_numpy(r6)).numpy(), R, atol=1e-12)
+    for dtype in (np.float32, np.float64):
+        a = r6.astype(dtype)
+        np.testing.assert_allclose(rot6d_rows_to_matrix(torch.from_numpy(a)).numpy(), rot6d_to_matrix(a), atol=1e-5)
 
 
 def test_ground_truth_matches_lerobot_action_chunks(synth_root: Path):
