@@ -141,6 +141,40 @@ def test_tiny_policy_overfits_one_batch(synth_root: Path, synth_meta):
     assert last <= first / 10, (first, last)
 
 
+
+@pytest.mark.slow
+def test_sampled_chunk_lands_on_the_overfitted_actions(synth_root: Path, synth_meta):
+    """Training and inference agree: after overfitting one batch, DDIM sampling (clipping, un-normalisation,
+    the timestep schedule) returns that batch's own action chunk. A training-only check cannot see a sampler
+    that diverges from the training objective; this one fails if it does.
+
+    ``prediction_type="sample"``: epsilon prediction needs far more than a test's budget before its samples
+    mean anything (on this batch its fixed-noise loss is still ~1.0 after 300 steps, for LeRobot's U-Net too).
+    """
+    from lerobot.policies.factory import make_policy
+
+    torch.manual_seed(0)
+    cfg = tiny_config(dropout=0.0, color_jitter_prob=0.0, prediction_type="sample", point_aug=False)
+    policy = make_policy(cfg, ds_meta=synth_meta)
+    batch = make_batch(synth_root, cfg.horizon, batch_size=2)
+    opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3, weight_decay=0.0)
+    for _ in range(60):
+        loss, _ = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    policy.eval()
+    obs = {k: v for k, v in batch.items() if k.startswith("observation.")}
+    with torch.no_grad():
+        chunk = policy.predict_action_chunk(obs)
+    target = batch["action"][:, : chunk.shape[1]]
+    per_arm = (chunk - target).abs().view(*chunk.shape[:2], -1, 10)
+    spread_m = target.view(*target.shape[:2], -1, 10)[..., :3].std().item()
+    assert spread_m > 0.2  # the targets differ: predicting their mean would fail below
+    assert per_arm[..., :3].mean().item() < 0.1 * spread_m, per_arm[..., :3].mean().item()
+    assert per_arm[..., 3:9].mean().item() < 0.1  # rot6d entries lie in [-1, 1]
+    assert per_arm[..., 9].mean().item() < 0.01  # gripper width (m)
+
 def test_save_load_roundtrip_identical_actions(tmp_path: Path, synth_root: Path, synth_meta):
     from lerobot.policies.factory import make_policy
 
