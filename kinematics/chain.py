@@ -1,53 +1,142 @@
-"""Forward kinematics of a URDF arm (pytorch-kinematics), batched, float64, mimic joints honoured.
+"""Forward kinematics of a URDF arm, batched, float64, mimic joints honoured: numpy, and torch for gradients.
 
-pytorch-kinematics (0.10) reads ``<mimic>`` but ignores it: every mimic joint becomes an independent
-degree of freedom. So the chain's DOF vector is computed here from the independent inputs by an
-affine map ``dof = M @ inputs + c`` resolved from the URDF (mimic chains of any depth), which keeps
-everything differentiable. Its URDF loader also rounds joint origins through float32; the frames
-are therefore built here from a float64 parse (``kinematics.urdf``) with pytorch-kinematics' own
-Frame/Joint/Link classes.
+The product path (ingest, encoder_to_pose, the visual stage's renders) needs poses, not gradients:
+:meth:`TreeKinematics.link_poses` and :meth:`ArmKinematics.tcp_pose` are plain numpy, so a worker running
+the classical chain never imports torch (~490 MB of RSS on its own). Calibration differentiates through
+FK: the ``*_torch`` methods run the same tree on pytorch-kinematics, imported on their first call.
+
+Mimic joints: a joint's value is an affine function of the independent inputs, ``dof = M @ inputs + c``,
+resolved from the URDF (mimic chains of any depth). pytorch-kinematics (0.10) reads ``<mimic>`` but
+ignores it (every mimic joint becomes an independent degree of freedom), so the torch path applies the
+same map before its FK, which keeps everything differentiable. Its URDF loader also rounds joint origins
+through float32; its frames are therefore built from the float64 parse (``kinematics.urdf``) with its own
+Frame/Joint/Link classes. Both paths compose ``T_base_link = T_base_parent @ (T_origin @ T_motion)`` in
+that grouping, with the same axis-angle formula, so they agree to float64 rounding.
 
 Frames: ``T_base_x`` maps points in frame x into the URDF root link frame ("base").
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pytorch_kinematics as pk
-import torch
 
 from kinematics.descriptions import resolve_urdf
 from kinematics.urdf import UrdfJoint, UrdfModel, load_urdf
 from schemas.errors import InputError
 
-DTYPE = torch.float64
+if TYPE_CHECKING:
+    import pytorch_kinematics as pk
+    import torch
+
 ARM_JOINT_TYPES = ("revolute", "continuous")
 GRIPPER_JOINT_NAME = "gripper_width_joint"  # the builtin descriptions' gripper joint (preferred when present)
+_FIXED, _REVOLUTE, _PRISMATIC = 0, 1, 2
+_MOTION = {"revolute": _REVOLUTE, "continuous": _REVOLUTE, "prismatic": _PRISMATIC}
 
 
-def _pk_frame(model: UrdfModel, link: str, joint: UrdfJoint | None) -> pk.frame.Frame:
-    """The pytorch-kinematics frame of ``link`` (reached through ``joint``) and, recursively, its subtree."""
-    if joint is None:
-        pk_joint = pk.frame.Joint(dtype=DTYPE)
+# ── the tree as arrays (numpy FK) ───────────────────────────────────
+
+@dataclass(frozen=True)
+class _Tree:
+    """Links in breadth-first order, children in file order (pytorch-kinematics' frame order too, so
+    ``link_names`` did not change with the numpy FK), each after its parent, with what moves it."""
+
+    links: tuple[str, ...]
+    parent: np.ndarray  # (n_links,) index of the parent link, -1 for the root
+    T_origin: np.ndarray  # (n_links, 4, 4) joint origin: the link in its parent's frame at joint value 0
+    motion: np.ndarray  # (n_links,) _FIXED, _REVOLUTE or _PRISMATIC
+    axis: np.ndarray  # (n_links, 3) unit joint axis in the link frame (unused for fixed)
+    joint: tuple[str | None, ...]  # the joint reaching each link (None for the root)
+
+    @property
+    def dof_names(self) -> tuple[str, ...]:
+        """The movable joints, in link order: the columns :func:`_fk` reads."""
+        return tuple(j for j, m in zip(self.joint, self.motion, strict=True) if m != _FIXED and j is not None)
+
+
+def _tree(model: UrdfModel, tip: str | None = None) -> _Tree:
+    """The whole tree of ``model``, or only the path from its root to ``tip``."""
+    entries: list[tuple[str, int, UrdfJoint | None]] = []
+    if tip is None:
+        queue: deque[tuple[str, int, UrdfJoint | None]] = deque([(model.root_link, -1, None)])
+        while queue:
+            link, parent, joint = queue.popleft()
+            entries.append((link, parent, joint))
+            queue.extend((child.child, len(entries) - 1, child) for child in model.child_joints(link))
     else:
-        offset = pk.Transform3d(matrix=torch.tensor(joint.T_parent_child0, dtype=DTYPE).unsqueeze(0), dtype=DTYPE)
-        jtype = {"revolute": "revolute", "continuous": "revolute", "prismatic": "prismatic"}.get(joint.type, "fixed")
-        limits = (joint.lower, joint.upper) if joint.lower is not None and joint.upper is not None else None
-        pk_joint = pk.frame.Joint(joint.name, offset=offset, joint_type=jtype, axis=tuple(joint.axis.tolist()),
-                                  dtype=DTYPE, limits=limits)
-    frame = pk.frame.Frame(link, link=pk.frame.Link(link), joint=pk_joint)
-    # Frame.__init__ only creates the list when no children are passed; assign explicitly.
-    frame.children = [_pk_frame(model, j.child, j) for j in model.child_joints(link)]
-    return frame
+        by_child = {j.child: j for j in model.joints.values()}
+        path: list[UrdfJoint] = []
+        link = tip
+        while link in by_child:
+            path.append(by_child[link])
+            link = by_child[link].parent
+        entries.append((model.root_link, -1, None))
+        for k, joint in enumerate(reversed(path)):
+            entries.append((joint.child, k, joint))
+    n = len(entries)
+    T_origin = np.tile(np.eye(4), (n, 1, 1))
+    axis = np.zeros((n, 3))
+    motion = np.zeros(n, dtype=np.int8)
+    for i, (_, _, joint) in enumerate(entries):
+        if joint is not None:
+            T_origin[i] = joint.T_parent_child0
+            axis[i] = joint.axis
+            motion[i] = _MOTION.get(joint.type, _FIXED)
+    return _Tree(links=tuple(e[0] for e in entries), parent=np.array([e[1] for e in entries]),
+                 T_origin=T_origin, motion=motion, axis=axis,
+                 joint=tuple(e[2].name if e[2] is not None else None for e in entries))
 
 
-def build_chain(model: UrdfModel) -> pk.Chain:
-    """Full-tree pytorch-kinematics chain (float64) of a parsed URDF; one frame per link, named after it."""
-    return pk.Chain(_pk_frame(model, model.root_link, None), dtype=DTYPE)
+def _revolute(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """(3,) unit axis, (B,) angles -> (B, 4, 4) rotations; pytorch-kinematics' formula term for term."""
+    c, s = np.cos(theta), np.sin(theta)
+    one_minus_c = 1.0 - c
+    kx, ky, kz = (float(v) for v in axis)
+    T = np.zeros((theta.shape[0], 4, 4))
+    T[:, 0, 0] = c + kx * kx * one_minus_c
+    T[:, 0, 1] = kx * ky * one_minus_c - kz * s
+    T[:, 0, 2] = kx * kz * one_minus_c + ky * s
+    T[:, 1, 0] = ky * kx * one_minus_c + kz * s
+    T[:, 1, 1] = c + ky * ky * one_minus_c
+    T[:, 1, 2] = ky * kz * one_minus_c - kx * s
+    T[:, 2, 0] = kz * kx * one_minus_c - ky * s
+    T[:, 2, 1] = kz * ky * one_minus_c + kx * s
+    T[:, 2, 2] = c + kz * kz * one_minus_c
+    T[:, 3, 3] = 1.0
+    return T
 
+
+def _prismatic(axis: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """(3,) unit axis, (B,) displacements -> (B, 4, 4) translations along the axis."""
+    T = np.tile(np.eye(4), (d.shape[0], 1, 1))
+    T[:, :3, 3] = d[:, None] * axis
+    return T
+
+
+def _fk(tree: _Tree, dof: np.ndarray) -> np.ndarray:
+    """(B, n_dof) values of ``tree.dof_names`` -> (n_links, B, 4, 4) T_base_link."""
+    batch = dof.shape[0]
+    out = np.empty((len(tree.links), batch, 4, 4))
+    k = 0
+    for i in range(len(tree.links)):
+        if tree.motion[i] == _FIXED:
+            local: np.ndarray = np.broadcast_to(tree.T_origin[i], (batch, 4, 4))
+        else:
+            move = _revolute if tree.motion[i] == _REVOLUTE else _prismatic
+            local = tree.T_origin[i] @ move(tree.axis[i], dof[:, k])
+            k += 1
+        parent = tree.parent[i]
+        out[i] = local if parent < 0 else out[parent] @ local
+    return out
+
+
+# ── mimic joints: the affine map from inputs to DOFs ────────────────
 
 def _affine_of(model: UrdfModel, name: str, inputs: Sequence[str], trail: tuple[str, ...] = ()
                ) -> tuple[np.ndarray, float, set[str]]:
@@ -83,6 +172,57 @@ def dof_map(model: UrdfModel, dof_names: Sequence[str], inputs: Sequence[str]
     return M, c, free
 
 
+# ── pytorch-kinematics (differentiable; imported on first use) ──────
+
+def _pk_frame(model: UrdfModel, link: str, joint: UrdfJoint | None) -> pk.frame.Frame:
+    """The pytorch-kinematics frame of ``link`` (reached through ``joint``) and, recursively, its subtree."""
+    import pytorch_kinematics as pk
+    import torch
+
+    dtype = torch.float64
+    if joint is None:
+        pk_joint = pk.frame.Joint(dtype=dtype)
+    else:
+        offset = pk.Transform3d(matrix=torch.tensor(joint.T_parent_child0, dtype=dtype).unsqueeze(0), dtype=dtype)
+        jtype = {"revolute": "revolute", "continuous": "revolute", "prismatic": "prismatic"}.get(joint.type, "fixed")
+        limits = (joint.lower, joint.upper) if joint.lower is not None and joint.upper is not None else None
+        pk_joint = pk.frame.Joint(joint.name, offset=offset, joint_type=jtype, axis=tuple(joint.axis.tolist()),
+                                  dtype=dtype, limits=limits)
+    frame = pk.frame.Frame(link, link=pk.frame.Link(link), joint=pk_joint)
+    # Frame.__init__ only creates the list when no children are passed; assign explicitly.
+    frame.children = [_pk_frame(model, j.child, j) for j in model.child_joints(link)]
+    return frame
+
+
+def build_chain(model: UrdfModel) -> pk.Chain:
+    """Full-tree pytorch-kinematics chain (float64) of a parsed URDF; one frame per link, named after it.
+
+    Imports torch: for calibration and tests, never the product's pose path.
+    """
+    import pytorch_kinematics as pk
+    import torch
+
+    return pk.Chain(_pk_frame(model, model.root_link, None), dtype=torch.float64)
+
+
+@dataclass(frozen=True)
+class _TorchFK:
+    """A pytorch-kinematics chain with the affine DOF map of its own DOF order, as float64 tensors."""
+
+    chain: Any  # pk.Chain or pk.SerialChain
+    M: torch.Tensor
+    c: torch.Tensor
+
+
+def _torch_fk(model: UrdfModel, chain: Any, inputs: Sequence[str]) -> _TorchFK:
+    import torch
+
+    M, c, _ = dof_map(model, chain.get_joint_parameter_names(), inputs)
+    return _TorchFK(chain, torch.tensor(M, dtype=torch.float64), torch.tensor(c, dtype=torch.float64))
+
+
+# ── the classes the stages and calibration use ──────────────────────
+
 class TreeKinematics:
     """Poses of every link of a URDF from a few independent joint values (mimic joints follow them).
 
@@ -100,32 +240,45 @@ class TreeKinematics:
             if not joint.movable or joint.mimic is not None:
                 raise InputError(f"joint {name!r} must be a movable, non-mimic joint (it is {joint.type}"
                                  f"{', mimic' if joint.mimic else ''})", file=self.urdf_path)
-        self.chain = build_chain(self.model)
-        n_frames = len(self.chain.idx_to_frame)
-        self.link_names: tuple[str, ...] = tuple(self.chain.idx_to_frame[i] for i in range(n_frames))
-        M, c, _ = dof_map(self.model, self.chain.get_joint_parameter_names(), self.inputs)
-        self._M = torch.tensor(M, dtype=DTYPE)
-        self._c = torch.tensor(c, dtype=DTYPE)
+        self._tree = _tree(self.model)
+        self.link_names: tuple[str, ...] = self._tree.links
+        self._M, self._c, _ = dof_map(self.model, self._tree.dof_names, self.inputs)
+        self._torch: _TorchFK | None = None  # built on the first *_torch call
 
-    def dof_values_torch(self, values: torch.Tensor) -> torch.Tensor:
-        """(B, n_inputs) -> (B, n_dof) in the chain's DOF order (mimic joints resolved)."""
-        return values @ self._M.T + self._c
-
-    def link_poses_torch(self, values: torch.Tensor) -> dict[str, torch.Tensor]:
-        """(..., n_inputs) joint values -> {link: (..., 4, 4) T_base_link}; differentiable."""
-        values = torch.as_tensor(values, dtype=DTYPE)
-        batch = values.shape[:-1]
-        flat = values.reshape(-1, len(self.inputs))
-        if flat.shape[0] == 0:
-            return {name: torch.zeros(*batch, 4, 4, dtype=DTYPE) for name in self.link_names}
-        T = self.chain.forward_kinematics_tensor(self.dof_values_torch(flat))  # (n_frames, B, 4, 4)
-        return {name: T[i].reshape(*batch, 4, 4) for i, name in enumerate(self.link_names)}
+    def _flat_inputs(self, values: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
+        values = np.asarray(values, dtype=np.float64)
+        if values.shape[-1:] != (len(self.inputs),):
+            raise ValueError(f"expected (..., {len(self.inputs)}) joint values, got shape {values.shape}")
+        return values.reshape(-1, len(self.inputs)), values.shape[:-1]
 
     def link_poses(self, values: np.ndarray) -> dict[str, np.ndarray]:
         """(..., n_inputs) joint values -> {link: (..., 4, 4) T_base_link} as float64 arrays."""
-        with torch.no_grad():
-            poses = self.link_poses_torch(torch.from_numpy(np.array(values, dtype=np.float64)))
-        return {name: T.numpy() for name, T in poses.items()}
+        flat, batch = self._flat_inputs(values)
+        T = _fk(self._tree, flat @ self._M.T + self._c)
+        return {name: T[i].reshape(*batch, 4, 4) for i, name in enumerate(self.link_names)}
+
+    def _torch_chain(self) -> _TorchFK:
+        if self._torch is None:
+            self._torch = _torch_fk(self.model, build_chain(self.model), self.inputs)
+        return self._torch
+
+    def dof_values_torch(self, values: torch.Tensor) -> torch.Tensor:
+        """(B, n_inputs) -> (B, n_dof) in the torch chain's DOF order (mimic joints resolved)."""
+        fk = self._torch_chain()
+        return values @ fk.M.T + fk.c
+
+    def link_poses_torch(self, values: torch.Tensor) -> dict[str, torch.Tensor]:
+        """(..., n_inputs) joint values -> {link: (..., 4, 4) T_base_link}; differentiable."""
+        import torch
+
+        fk = self._torch_chain()
+        values = torch.as_tensor(values, dtype=torch.float64)
+        batch = values.shape[:-1]
+        flat = values.reshape(-1, len(self.inputs))
+        if flat.shape[0] == 0:
+            return {name: torch.zeros(*batch, 4, 4, dtype=torch.float64) for name in self.link_names}
+        T = fk.chain.forward_kinematics_tensor(self.dof_values_torch(flat))  # (n_frames, B, 4, 4)
+        return {fk.chain.idx_to_frame[i]: T[i].reshape(*batch, 4, 4) for i in range(T.shape[0])}
 
 
 class ArmKinematics:
@@ -134,7 +287,7 @@ class ArmKinematics:
     ``joint_names`` are the arm's revolute joints in encoder order; ``tcp_offset_m`` is a translation
     in the ``tcp_link`` frame. ``gripper_joint`` drives the gripper (its value is the opening in m);
     by default ``gripper_width_joint`` if the URDF has it, else the only movable non-mimic joint that
-    is not an arm joint, else none. The chain is built once; calls are batched and float64.
+    is not an arm joint, else none. The tree is read once; calls are batched and float64.
     """
 
     def __init__(self, urdf_path: str | Path, joint_names: Sequence[str], tcp_link: str = "flange",
@@ -170,9 +323,9 @@ class ArmKinematics:
         inputs = self.joint_names + ((self.gripper_joint,) if self.gripper_joint else ())
         self.tree = TreeKinematics(self.urdf_path, inputs, model=model)
 
-        # Serial chain root -> tcp_link: cheaper than the full tree for the TCP alone.
-        self._serial = pk.SerialChain(self.tree.chain, tcp_link, dtype=DTYPE)
-        M, c, free = dof_map(model, self._serial.get_joint_parameter_names(), self.joint_names)
+        # The path root -> tcp_link alone: cheaper than the full tree for the TCP.
+        self._serial = _tree(model, tip=tcp_link)
+        M, c, free = dof_map(model, self._serial.dof_names, self.joint_names)
         if free:
             dof, deps = next(iter(free.items()))
             raise InputError(f"tcp_link {tcp_link!r} moves with joint {sorted(deps)[0]!r} (via {dof!r}), "
@@ -181,12 +334,10 @@ class ArmKinematics:
         if unused:
             raise InputError(f"arm joint {unused[0]!r} is not between the root link {self.root_link!r} and "
                              f"tcp_link {tcp_link!r}", file=self.urdf_path)
-        self._serial_M = torch.tensor(M, dtype=DTYPE)
-        self._serial_c = torch.tensor(c, dtype=DTYPE)
-        self._tcp_index = self._serial.frame_to_idx[tcp_link]
-        T_tcplink_tcp = torch.eye(4, dtype=DTYPE)
-        T_tcplink_tcp[:3, 3] = torch.tensor(self.tcp_offset_m, dtype=DTYPE)
-        self._T_tcplink_tcp = T_tcplink_tcp
+        self._serial_M, self._serial_c = M, c
+        self._T_tcplink_tcp = np.eye(4)
+        self._T_tcplink_tcp[:3, 3] = self.tcp_offset_m
+        self._serial_torch: _TorchFK | None = None  # built on the first tcp_pose_torch call
 
     def _pick_gripper_joint(self, requested: str | None) -> str | None:
         joints = self.model.joints
@@ -207,49 +358,69 @@ class ArmKinematics:
         """Every link of the URDF (the keys of :meth:`link_poses`)."""
         return self.tree.link_names
 
-    def _check_q(self, q: torch.Tensor) -> None:
+    def _check_q(self, q: np.ndarray | torch.Tensor) -> None:
         if q.shape[-1] != len(self.joint_names):
             raise ValueError(f"expected (..., {len(self.joint_names)}) joint angles, got shape {tuple(q.shape)}")
 
+    def tcp_pose(self, q_rad: np.ndarray) -> np.ndarray:
+        """(..., 7) joint angles (rad) -> (..., 4, 4) T_base_tcp (float64)."""
+        q = np.asarray(q_rad, dtype=np.float64)
+        self._check_q(q)
+        flat = q.reshape(-1, q.shape[-1])
+        T_base_tcplink = _fk(self._serial, flat @ self._serial_M.T + self._serial_c)[-1]
+        return (T_base_tcplink @ self._T_tcplink_tcp).reshape(*q.shape[:-1], 4, 4)
+
+    def _inputs(self, q_rad: np.ndarray, gripper_width_m: np.ndarray | None) -> np.ndarray:
+        q = np.asarray(q_rad, dtype=np.float64)
+        self._check_q(q)
+        if self.gripper_joint is None:
+            return q
+        width = (np.zeros(q.shape[:-1]) if gripper_width_m is None  # closed
+                 else np.broadcast_to(np.asarray(gripper_width_m, dtype=np.float64), q.shape[:-1]))
+        return np.concatenate([q, width[..., None]], axis=-1)
+
+    def link_poses(self, q_rad: np.ndarray, gripper_width_m: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """(N, 7) joints (rad), (N,) gripper opening (m; None = closed) -> {link: (N, 4, 4) T_base_link}."""
+        return self.tree.link_poses(self._inputs(q_rad, gripper_width_m))
+
+    # differentiable twins (calibration): pytorch-kinematics, imported on the first call
+
     def tcp_pose_torch(self, q: torch.Tensor) -> torch.Tensor:
         """(..., 7) joint angles (rad) -> (..., 4, 4) T_base_tcp; differentiable w.r.t. q."""
-        q = torch.as_tensor(q, dtype=DTYPE)
+        import pytorch_kinematics as pk
+        import torch
+
+        q = torch.as_tensor(q, dtype=torch.float64)
         self._check_q(q)
         batch = q.shape[:-1]
         flat = q.reshape(-1, q.shape[-1])
         if flat.shape[0] == 0:
-            return torch.zeros(*batch, 4, 4, dtype=DTYPE)
-        th = flat @ self._serial_M.T + self._serial_c
-        T_base_tcplink = self._serial.forward_kinematics_tensor(th)[self._tcp_index]
-        return (T_base_tcplink @ self._T_tcplink_tcp).reshape(*batch, 4, 4)
-
-    def tcp_pose(self, q_rad: np.ndarray) -> np.ndarray:
-        """(N, 7) joint angles (rad) -> (N, 4, 4) T_base_tcp (float64)."""
-        with torch.no_grad():
-            return self.tcp_pose_torch(torch.from_numpy(np.array(q_rad, dtype=np.float64))).numpy()
+            return torch.zeros(*batch, 4, 4, dtype=torch.float64)
+        if self._serial_torch is None:
+            serial = pk.SerialChain(self.tree._torch_chain().chain, self.tcp_link, dtype=torch.float64)
+            self._serial_torch = _torch_fk(self.model, serial, self.joint_names)
+        fk = self._serial_torch
+        T_base_tcplink = fk.chain.forward_kinematics_tensor(flat @ fk.M.T + fk.c)[fk.chain.frame_to_idx[self.tcp_link]]
+        T_tcplink_tcp = torch.as_tensor(self._T_tcplink_tcp, dtype=torch.float64)
+        return (T_base_tcplink @ T_tcplink_tcp).reshape(*batch, 4, 4)
 
     def _inputs_torch(self, q: torch.Tensor, gripper_width_m: torch.Tensor | None) -> torch.Tensor:
-        q = torch.as_tensor(q, dtype=DTYPE)
+        import torch
+
+        q = torch.as_tensor(q, dtype=torch.float64)
         self._check_q(q)
         if self.gripper_joint is None:
             return q
         if gripper_width_m is None:
-            width = torch.zeros(q.shape[:-1], dtype=DTYPE)  # closed
+            width = torch.zeros(q.shape[:-1], dtype=torch.float64)  # closed
         else:
-            width = torch.as_tensor(gripper_width_m, dtype=DTYPE).expand(q.shape[:-1])
+            width = torch.as_tensor(gripper_width_m, dtype=torch.float64).expand(q.shape[:-1])
         return torch.cat([q, width.unsqueeze(-1)], dim=-1)
 
     def link_poses_torch(self, q: torch.Tensor, gripper_width_m: torch.Tensor | None = None
                          ) -> dict[str, torch.Tensor]:
         """(..., 7) joints, (...,) gripper opening (m; None = closed) -> {link: (..., 4, 4) T_base_link}."""
         return self.tree.link_poses_torch(self._inputs_torch(q, gripper_width_m))
-
-    def link_poses(self, q_rad: np.ndarray, gripper_width_m: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """(N, 7) joints (rad), (N,) gripper opening (m; None = closed) -> {link: (N, 4, 4) T_base_link}."""
-        with torch.no_grad():
-            width = None if gripper_width_m is None else torch.from_numpy(np.array(gripper_width_m, np.float64))
-            poses = self.link_poses_torch(torch.from_numpy(np.array(q_rad, dtype=np.float64)), width)
-        return {name: T.numpy() for name, T in poses.items()}
 
 
 def arm_joint_lower_rad(urdf_spec: str | Path, arm_joints: Mapping[str, Sequence[str]]) -> dict[str, np.ndarray]:

@@ -12,6 +12,14 @@ writer is dead (a killed run), and nothing else.
 
 An array that was itself loaded from the store and is saved unchanged (an identity stage) is
 hard-linked rather than copied.
+
+Size and eviction: :meth:`StageCache.size_bytes` is what the store holds on disk (a hard-linked array
+counted once). A run *claims* the entries it will use (:meth:`StageCache.claim`: their folders' mtimes
+become "now", which is what least-recently-used means here) and, at its end, :meth:`StageCache.finish_run`
+evicts the least recently used entries of other runs until the store fits its limit. An entry is never
+evicted while a run that may need it is alive: each claiming run leaves a marker in ``.runs/`` with its
+start time, and only entries last used before the earliest live marker's start are candidates (the
+current run's own entries were claimed after its start, so they are always kept).
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ import errno
 import hashlib
 import importlib
 import json
+import math
 import os
 import re
 import shutil
@@ -33,6 +42,7 @@ import threading
 import time
 import uuid
 import weakref
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -43,13 +53,20 @@ from schemas.digest import sha256_file
 VALUE_FILE = "value.json"
 SUMMARY_FILE = "summary.json"
 HASHES_FILE = "file_hashes.json"
+RUNS_DIR = ".runs"
+"""Markers of the runs using the store now (``temp_name("claim", "run")``: they name their process)."""
+STALE_CLAIM_S = 7 * 24 * 3600
+"""A run marker older than this is ignored (its run, on another host, must have died without removing it)."""
+GB = 1e9
+DEFAULT_MAX_GB = 50.0
+"""The store's default size limit (``--cache-max-gb``), checked at the end of each run: see finish_run."""
 _TAG = "__airexo__"
 TEST_HOLD_ENV = "AIREXO_TEST_HOLD"
 """Tests only: a point name (``ingest``, ``visual``, ... or ``write``) where a run announces itself on
 stderr and sleeps, so a test can kill it there (``tests/test_reliability_kill.py``)."""
 
 _HOST = re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:24] or "host"
-_TEMP_RE = re.compile(r"^\.(?P<name>.+)\.(?:tmp|old)-(?P<host>[A-Za-z0-9]+)-(?P<pid>\d+)-[0-9a-f]{8}$")
+_TEMP_RE = re.compile(r"^\.(?P<name>.+)\.(?:tmp|old|run)-(?P<host>[A-Za-z0-9]+)-(?P<pid>\d+)-[0-9a-f]{8}$")
 
 
 TEST_HOLD_ONCE_ENV = "AIREXO_TEST_HOLD_ONCE"
@@ -156,6 +173,8 @@ class StageCache:
         # Arrays we handed out as memory maps, by id, so saving one unchanged can link its file.
         self._loaded: dict[int, tuple[weakref.ref, Path]] = {}
         self._lock = threading.Lock()
+        self._run_marker: weakref.finalize | None = None  # this run's marker in .runs/ (see claim); removes it
+        self._claimed: set[Path] = set()  # entry folders this run uses: never evicted by it
 
     # Pickled into dask tasks: only the path travels; each process keeps its own bookkeeping.
     def __getstate__(self) -> dict[str, Any]:
@@ -232,6 +251,7 @@ class StageCache:
         candidates = [p for p in self.root.glob(".*") if p.name.startswith(f".{HASHES_FILE}.")]
         with contextlib.suppress(OSError):
             candidates += list(self.root.glob("*/*/.*"))
+            candidates += list((self.root / RUNS_DIR).glob(".*"))  # run markers (see claim)
         for path in candidates:
             if owner_dead(path):
                 if path.is_dir():
@@ -286,6 +306,134 @@ class StageCache:
             return None
         ref, path = hit
         return path if ref() is arr and path.is_file() else None
+
+    # ── size and eviction ────────────────────────────────────────────
+    def entries(self) -> list[Path]:
+        """Every complete entry's folder (``<stage>/<key[:2]>/<key>``)."""
+        return [p.parent for p in self.root.glob(f"[!.]*/[!.]*/[!.]*/{VALUE_FILE}")]
+
+    def size_bytes(self) -> int:
+        """Bytes the store holds on disk: every file under the root, a hard-linked file counted once (the run
+        markers aside: they come and go with runs and weigh nothing)."""
+        seen: set[tuple[int, int]] = set()
+        total = 0
+        for folder, dirs, names in os.walk(self.root):
+            if folder == str(self.root) and RUNS_DIR in dirs:
+                dirs.remove(RUNS_DIR)
+            for name in names:
+                try:
+                    st = os.lstat(os.path.join(folder, name))
+                except FileNotFoundError:
+                    continue  # removed meanwhile (another run's temporary)
+                if (st.st_dev, st.st_ino) not in seen:
+                    seen.add((st.st_dev, st.st_ino))
+                    total += st.st_size
+        return total
+
+    def claim(self, entries: Iterable[tuple[str, str]]) -> None:
+        """Mark ``(stage, key)`` entries as used by this run now (those not stored yet will be, later).
+
+        The first claim also leaves this run's marker in ``.runs/``: from then on no other run's
+        :meth:`finish_run` evicts an entry this run used, read or wrote.
+        """
+        if self._run_marker is None:
+            runs = self.root / RUNS_DIR
+            runs.mkdir(exist_ok=True)
+            marker = runs / temp_name("claim", "run")  # names its process, but is no temporary: not ".tmp-"
+            marker.write_text(json.dumps({"started": time.time()}))
+            # Removed by release(), or when this object goes (a run that failed before finish_run).
+            self._run_marker = weakref.finalize(self, _unlink_quietly, marker)
+        now = time.time()
+        for stage, key in entries:
+            entry = self.entry_dir(stage, key)
+            self._claimed.add(entry)
+            with contextlib.suppress(FileNotFoundError):
+                os.utime(entry, (now, now))
+
+    def release(self) -> None:
+        """Drop this run's marker (the run ended, done or failed); idempotent."""
+        if self._run_marker is not None:
+            self._run_marker()
+            self._run_marker = None
+        self._claimed.clear()
+
+    def _oldest_live_claim(self) -> float:
+        """The earliest start time among the runs using the store now (markers of dead ones are removed)."""
+        now = time.time()
+        oldest = now
+        runs = self.root / RUNS_DIR
+        for marker in runs.glob(".*") if runs.is_dir() else ():
+            if owner_dead(marker):
+                with contextlib.suppress(FileNotFoundError):
+                    marker.unlink()
+                continue
+            try:
+                started = float(json.loads(marker.read_text())["started"])
+            except FileNotFoundError:
+                continue  # that run just ended
+            except (ValueError, KeyError, TypeError):  # being written: that run starts now
+                started = now
+            # Another host's run cannot be checked from here; one "running" for a week crashed long ago.
+            if now - started < STALE_CLAIM_S:
+                oldest = min(oldest, started)
+        return oldest
+
+    def evict(self, max_bytes: float, keep: Iterable[tuple[str, str]] = ()) -> dict[str, Any]:
+        """Remove least recently used entries until the store holds at most ``max_bytes``.
+
+        Never one this run claimed or one in ``keep``, nor one used since the start of a live run (see the
+        module docstring), so the store can stay above the limit. Returns the size before and after and
+        what was evicted.
+        """
+        before = self.size_bytes()
+        kept = self._claimed | {self.entry_dir(stage, key) for stage, key in keep}
+        size, evicted, freed = before, 0, 0
+        if size > max_bytes:
+            cutoff = self._oldest_live_claim()
+            candidates = []
+            for entry in self.entries():
+                with contextlib.suppress(FileNotFoundError):
+                    used = entry.stat().st_mtime
+                    if entry not in kept and used < cutoff:
+                        candidates.append((used, str(entry)))
+            for _, entry in sorted(candidates):
+                if size <= max_bytes:
+                    break
+                gone = self._remove_entry(Path(entry))
+                size -= gone
+                freed += gone
+                evicted += 1
+        return {"size_before_bytes": before, "size_bytes": size, "evicted_entries": evicted,
+                "evicted_bytes": freed}
+
+    def _remove_entry(self, entry: Path) -> int:
+        """Remove one entry; the bytes that freed (a file still linked from another entry frees nothing)."""
+        aside = entry.parent / temp_name(entry.name, "old")
+        try:
+            os.replace(entry, aside)  # first out of sight: a reader never finds half an entry
+        except FileNotFoundError:
+            return 0
+        freed = 0
+        for path in aside.iterdir():
+            with contextlib.suppress(FileNotFoundError):
+                st = path.lstat()
+                freed += st.st_size if st.st_nlink == 1 else 0
+        shutil.rmtree(aside, ignore_errors=True)
+        return freed
+
+    def finish_run(self, max_gb: float | None = None) -> dict[str, Any]:
+        """End of a run: :meth:`evict` down to ``max_gb`` (None: :data:`DEFAULT_MAX_GB`; ``inf``: no limit),
+        then :meth:`release`. Returns the run report's ``cache`` numbers (GB = 1e9 bytes)."""
+        limit = DEFAULT_MAX_GB if max_gb is None else float(max_gb)
+        try:
+            result = self.evict(limit * GB) if math.isfinite(limit) else None
+            size = result["size_bytes"] if result else self.size_bytes()
+        finally:
+            self.release()
+        evicted = result["evicted_bytes"] if result else 0
+        return {"size_bytes": size, "size_gb": round(size / GB, 3), "max_gb": limit if math.isfinite(limit) else None,
+                "evicted_entries": result["evicted_entries"] if result else 0, "evicted_bytes": evicted,
+                "evicted_gb": round(evicted / GB, 3)}
 
     # ── loading ──────────────────────────────────────────────────────
     def load(self, stage: str, key: str) -> Any:
@@ -370,6 +518,11 @@ class StageCache:
                     tmp.unlink()
                 raise
         return sha
+
+
+def _unlink_quietly(path: Path) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        path.unlink()
 
 
 def _read_json(path: Path) -> dict[str, Any]:

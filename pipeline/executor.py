@@ -33,7 +33,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-import dask
 from dask.callbacks import Callback
 from dask.delayed import Delayed
 from distributed.diagnostics.plugin import WorkerPlugin
@@ -133,10 +132,22 @@ def check_worker_paths(check: PathCheck) -> list[str]:
 
 
 def peak_rss_mb() -> float:
-    """This process's peak resident memory so far (MB; Linux reports ru_maxrss in KiB)."""
+    """This process's peak resident memory so far (MB).
+
+    Linux: ``VmHWM``, the high-water mark of this program's own memory. Not ``ru_maxrss``: that one survives
+    ``exec``, so a worker spawned (fork + exec) from a driver that had imported LeRobot reported the driver's
+    size at the fork (830 MB for an idle worker holding 75 MB). Elsewhere ``ru_maxrss`` (Linux units).
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return round(int(line.split()[1]) / 1024, 1)  # kB
+    except OSError:
+        pass
     import resource
 
-    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)  # KiB (Linux)
 
 
 def _has_bokeh() -> bool:
@@ -148,6 +159,7 @@ class Executor(Protocol):
     """Runs groups of delayed tasks (one group per episode) and reports each finished task."""
 
     description: str
+    n_workers: int  # processes that run tasks at once (shards are planned for them)
 
     def run(self, groups: Sequence[Sequence[Delayed]], on_result: OnResult) -> None: ...
 
@@ -164,17 +176,33 @@ class SyncExecutor:
     """dask's synchronous scheduler, one episode after another, in this thread."""
 
     description = "synchronous (in process)"
+    n_workers = 1
 
     def run(self, groups: Sequence[Sequence[Delayed]], on_result: OnResult) -> None:
-        def posttask(key: Any, result: Any, dsk: Any, state: Any, worker_id: Any) -> None:
-            if isinstance(result, StageResult):
-                on_result(result)
+        """Each group's tasks in turn; a task of a later group that depends on an earlier group's
+        (a shard's write task on its episodes) gets their results, it does not run them again."""
+        from dask._task_spec import DataNode
+        from dask.local import get_sync
 
+        done: dict[Any, Any] = {}
         for group in groups:
             if not group:
                 continue
+            wanted = {task.key for task in group}
+
+            def posttask(key: Any, result: Any, dsk: Any, state: Any, worker_id: Any,
+                         wanted: set[Any] = wanted) -> None:
+                done[key] = result
+                if key in wanted:
+                    on_result(result)
+
+            graph: dict[Any, Any] = {}
+            for task in group:
+                graph.update(task.__dask_graph__())
+            for key in graph.keys() & done.keys():
+                graph[key] = DataNode(key, done[key])
             with Callback(posttask=posttask):
-                dask.compute(*group, scheduler="synchronous")
+                get_sync(graph, [task.key for task in group])
 
     def warm(self, fn: Callable[..., Any], *args: Any) -> None:
         """Run ``fn(*args)`` where the tasks will run (here)."""
@@ -235,6 +263,14 @@ class DistributedExecutor:
             # The scheduler lives in this process and logs every client request at INFO.
             logging.getLogger("distributed").setLevel(logging.WARNING)
         self.client.register_plugin(QuietInputErrors())
+
+    @property
+    def n_workers(self) -> int:
+        """Workers now connected (what the shards are planned for)."""
+        try:
+            return max(1, len(self.client.scheduler_info().get("workers", {})))
+        except Exception:  # noqa: BLE001 - a planning figure; one writer is always correct
+            return 1
 
     @property
     def dashboard_link(self) -> str | None:

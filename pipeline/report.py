@@ -55,6 +55,7 @@ class RunReport:
     depth_px_beyond_range: int = 0
     qa: list[dict[str, Any]] = field(default_factory=list)  # per episode: QA video and contact sheet paths
     peak_rss_mb: dict[str, float] = field(default_factory=dict)  # per process: driver, each worker (MB)
+    cache: dict[str, Any] | None = None  # the stage cache after the run: size_gb, max_gb, evicted_* (None: --no-cache)
 
     @property
     def frames_in(self) -> int:
@@ -107,6 +108,7 @@ class RunReport:
             "episodes": [asdict(e) for e in self.episodes],
             "qa": self.qa,
             "peak_rss_mb": self.peak_rss_mb,
+            "cache": self.cache,
         }
 
     def summary_lines(self) -> list[str]:
@@ -136,7 +138,7 @@ class RunReport:
         lines.append("")
         lines.append(f"executor: {self.executor}")
         if self.cache_dir:
-            lines.append(f"cache: {self.cache_dir}")
+            lines.append(f"cache: {self.cache_dir}" + (f" ({cache_text(self.cache)})" if self.cache else ""))
         if self.peak_rss_mb:
             lines.append("peak RSS (MB): " + ", ".join(f"{k} {v:.0f}" for k, v in self.peak_rss_mb.items()))
         lines.append("")
@@ -174,3 +176,20 @@ def uncertain_summary(uncertain_mask: Any, top: int = 5) -> dict[str, Any]:
     frames = int(np.count_nonzero(counts))
     return {"frames": frames, "frames_frac": round(frames / max(n, 1), 4), "px_total": int(counts.sum()),
             "max_px": int(counts.max(initial=0)), "worst_frames": worst}
+
+
+def cache_text(cache: dict[str, Any]) -> str:
+    """The stage cache's numbers in words: ``4.21 GB, limit 50 GB; evicted 12 entries (1.3 GB)``."""
+    limit = "no limit" if cache.get("max_gb") is None else f"limit {cache['max_gb']:g} GB"
+    text = f"{_size(cache['size_bytes'])}, {limit}"
+    if cache.get("evicted_entries"):
+        text += f"; evicted {cache['evicted_entries']} entries ({_size(cache['evicted_bytes'])})"
+    return text
+
+
+def _size(nbytes: int) -> str:
+    """Bytes in decimal units (as ``--cache-max-gb`` counts them), three significant digits."""
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if nbytes >= scale:
+            return f"{nbytes / scale:.3g} {unit}"
+    return f"{nbytes} B"

@@ -1,8 +1,12 @@
-"""The stage cache: dataclass round trip (arrays as read-only memmaps), atomic entries, links, file hashes."""
+"""The stage cache: dataclass round trip (arrays as read-only memmaps), atomic entries, links, file hashes,
+size and least-recently-used eviction."""
 
 from __future__ import annotations
 
+import gc
+import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -199,3 +203,154 @@ def test_keep_an_entry_another_process_stored(tmp_path: Path) -> None:
     assert cache.load("s", "k") == {"who": "first"}
     cache.save("s", "k", {"who": "forced"})
     assert cache.load("s", "k") == {"who": "forced"}
+
+
+# ── size and eviction ─────────────────────────────────────────────────
+
+def _aged(cache: StageCache, stage: str, key: str, nbytes: int, age_s: float) -> None:
+    """An entry of ``nbytes`` of array data, last used ``age_s`` ago."""
+    cache.save(stage, key, {"x": np.zeros(nbytes, np.uint8)})
+    t = time.time() - age_s
+    os.utime(cache.entry_dir(stage, key), (t, t))
+
+
+def _file_bytes(root: Path) -> int:
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+
+
+def test_size_counts_a_linked_array_once(tmp_path: Path) -> None:
+    cache = StageCache(tmp_path / "c")
+    cache.save("ingest", "a", fake_ingested(4))
+    ep = cache.load("ingest", "a")
+    one = cache.size_bytes()
+    assert one == _file_bytes(cache.root)  # nothing linked yet: every file
+    cache.save("visual", "b", VisualEpisode(rgb=ep.rgb, depth_mm=ep.depth_mm))  # both arrays linked
+    linked = sum(p.stat().st_size for p in cache.entry_dir("visual", "b").glob("*.npy"))
+    assert linked > 0 and cache.size_bytes() == _file_bytes(cache.root) - linked
+
+
+def test_eviction_removes_the_least_recently_used_first(tmp_path: Path) -> None:
+    cache = StageCache(tmp_path / "c")
+    for key, age in (("k_old", 300), ("k_mid", 200), ("k_new", 100), ("k_keep", 400)):
+        _aged(cache, "ingest", key, 100_000, age)
+    total = cache.size_bytes()
+    result = cache.evict(total - 150_000, keep=[("ingest", "k_keep")])  # two entries must go
+    assert [cache.has("ingest", k) for k in ("k_old", "k_mid", "k_new", "k_keep")] == [False, False, True, True]
+    assert result["evicted_entries"] == 2 and result["size_before_bytes"] == total
+    assert result["size_bytes"] == cache.size_bytes() == total - result["evicted_bytes"]
+    assert 200_000 < result["evicted_bytes"] < 201_000  # the arrays and their small files
+    assert not [p for p in cache.root.rglob(".*") if "tmp-" in p.name or "old-" in p.name]  # nothing set aside
+    # Under the limit already: nothing happens.
+    assert cache.evict(10 * total)["evicted_entries"] == 0 and cache.has("ingest", "k_new")
+
+
+def test_eviction_counts_a_linked_array_when_its_last_link_goes(tmp_path: Path) -> None:
+    cache = StageCache(tmp_path / "c")
+    _aged(cache, "ingest", "a", 100_000, 300)
+    arr = cache.load("ingest", "a")["x"]
+    cache.save("visual", "b", {"x": arr})  # the same file, linked
+    t = time.time() - 200
+    os.utime(cache.entry_dir("visual", "b"), (t, t))
+    result = cache.evict(0)
+    assert result["evicted_entries"] == 2 and result["size_bytes"] == cache.size_bytes() < 1000
+    assert 100_000 < result["evicted_bytes"] < 101_000  # the shared array freed once
+
+
+def test_entries_a_live_run_uses_are_never_evicted(tmp_path: Path) -> None:
+    """Run A claims its entries (and leaves its marker); run B, finishing with a limit of 0, evicts only
+    what was last used before A started; once A is done, B's next eviction may take A's entries."""
+    root = tmp_path / "c"
+    setup = StageCache(root)
+    _aged(setup, "ingest", "used_by_a", 50_000, 500)
+    _aged(setup, "ingest", "unused", 50_000, 400)
+    a = StageCache(root)
+    a.claim([("ingest", "used_by_a"), ("visual", "not_yet_written")])
+    markers = list((root / ".runs").iterdir())
+    assert len(markers) == 1 and f"-{os.getpid()}-" in markers[0].name
+    b = StageCache(root)
+    b.claim([("ingest", "b_own")])
+    _aged(b, "ingest", "b_own", 50_000, 1000)  # old-looking, but B's own
+    # Written by A after it started (e.g. a stage of A finishing now).
+    a.save("visual", "not_yet_written", {"x": np.zeros(10)})
+    report = b.finish_run(0.0)
+    assert report["evicted_entries"] == 1 and not setup.has("ingest", "unused")
+    assert setup.has("ingest", "used_by_a") and setup.has("visual", "not_yet_written") and setup.has("ingest", "b_own")
+    assert report["max_gb"] == 0.0 and report["size_bytes"] == setup.size_bytes()
+    assert len(list((root / ".runs").iterdir())) == 1  # B's marker gone, A's still there
+    a.release()
+    assert list((root / ".runs").iterdir()) == []
+    assert StageCache(root).evict(0)["evicted_entries"] == 3  # nobody is using anything now
+
+
+def test_markers_of_dead_runs_are_ignored_and_removed(tmp_path: Path) -> None:
+    import pipeline.cache as cache_mod
+
+    cache = StageCache(tmp_path / "c")
+    _aged(cache, "ingest", "k", 1000, 100)
+    runs = cache.root / ".runs"
+    runs.mkdir()
+    dead = runs / f".claim.run-{cache_mod._HOST}-{_dead_pid()}-0123abcd"
+    dead.write_text(json.dumps({"started": time.time() - 3600}))  # would protect k, were it alive
+    ancient = runs / f".claim.run-otherhost{cache_mod._HOST}-1-0123abcd"  # another host's, a month old
+    ancient.write_text(json.dumps({"started": time.time() - 30 * 86400}))
+    assert cache.evict(0)["evicted_entries"] == 1
+    assert not dead.exists() and ancient.exists()  # another host's is not ours to remove
+    # A killed run's marker also goes with the next run's sweep; a live one's stays. Neither reads as a
+    # temporary (".tmp-"/".old-"), which the reliability tests look for after killed runs.
+    dead.write_text("{}")
+    cache.claim([])
+    live = next(p for p in runs.iterdir() if p != ancient and p != dead)
+    assert cache.sweep_stale() == [dead] and live.exists()
+    assert ".tmp-" not in live.name and ".old-" not in live.name
+
+
+def test_a_failed_run_leaves_no_marker(tmp_path: Path) -> None:
+    cache = StageCache(tmp_path / "c")
+    cache.claim([])
+    assert len(list((cache.root / ".runs").iterdir())) == 1
+    del cache  # the run failed before finish_run: its cache object goes
+    gc.collect()
+    assert list((tmp_path / "c" / ".runs").iterdir()) == []
+
+
+def test_no_limit_reports_the_size(tmp_path: Path) -> None:
+    cache = StageCache(tmp_path / "c")
+    _aged(cache, "ingest", "k", 10_000, 1000)
+    cache.claim([])
+    report = cache.finish_run(float("inf"))
+    size = cache.size_bytes()
+    assert report == {"size_bytes": size, "size_gb": round(size / 1e9, 3), "max_gb": None, "evicted_entries": 0,
+                      "evicted_bytes": 0, "evicted_gb": 0.0}
+    assert cache.has("ingest", "k") and list((cache.root / ".runs").iterdir()) == []
+
+
+def test_a_run_reports_the_cache_and_evicts_other_runs_entries(tmp_path: Path) -> None:
+    """adapt() with a limit of 0: the other dataset's entries go, this run's stay (a rerun is all cached)."""
+    from fixtures.fakes import fake_pipeline, write_fake_dataset
+
+    from pipeline.run import AdaptOptions, adapt
+
+    cache_dir = tmp_path / "cache"
+
+    def run(dataset: Path, out: Path, max_gb: float | None) -> dict:
+        opts = AdaptOptions(workers=0, quiet=True, cache_dir=cache_dir, cache_max_gb=max_gb, overwrite=True)
+        report = adapt(dataset, out, opts, spec=fake_pipeline(), log=None)
+        data = json.loads((out / "report.json").read_text())["cache"]
+        assert data == report.cache
+        return {"cache": data, "computed": {k: t.computed for k, t in report.stages.items()}}
+
+    a = write_fake_dataset(tmp_path / "a", [[8, 6]])
+    b = write_fake_dataset(tmp_path / "b", [[7], [9]])
+    first = run(a, tmp_path / "out_a", None)
+    assert first["cache"]["max_gb"] == 50.0 and first["cache"]["evicted_entries"] == 0
+    assert first["cache"]["size_bytes"] == StageCache(cache_dir).size_bytes() > 0
+    entries_a = len(StageCache(cache_dir).entries())
+    assert entries_a == 1 + 2 * 4  # a scan, four stages of two episodes
+    second = run(b, tmp_path / "out_b", 0.0)
+    assert second["cache"]["evicted_entries"] == entries_a and second["cache"]["evicted_bytes"] > 0
+    assert second["cache"]["size_bytes"] == StageCache(cache_dir).size_bytes()
+    assert len(StageCache(cache_dir).entries()) == 2 + 2 * 4
+    assert "evicted 9 entries" in (tmp_path / "out_b" / "report.txt").read_text()
+    again = run(b, tmp_path / "out_b", 0.0)
+    assert again["computed"]["ingest"] == 0 and again["cache"]["evicted_entries"] == 0
+    assert list((cache_dir / ".runs").iterdir()) == []

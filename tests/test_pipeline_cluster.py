@@ -189,6 +189,11 @@ def loaded(names: tuple[str, ...]) -> list[str]:
     return [n for n in names if n in sys.modules]
 
 
+LEARNED_BACKEND_MODULES = ("render.diffusion",)
+"""In the visual stage's code digest, but imported only by a learned refiner (``stages.refine`` loads it
+when ``refine: controlnet`` is configured): torch and diffusers are its job."""
+
+
 def import_classical_chain() -> None:
     """Run on a worker: import every module of the classical chain (ingest, FK, filter, the classical visual
     adaptor), as its first tasks would."""
@@ -197,7 +202,8 @@ def import_classical_chain() -> None:
     from pipeline.registry import _INGEST_CODE, _POSE_CODE, _VISUAL_CODE
 
     for mod in (*_INGEST_CODE, *_POSE_CODE, "stages.filter", *_VISUAL_CODE):
-        importlib.import_module(mod)
+        if mod not in LEARNED_BACKEND_MODULES:
+            importlib.import_module(mod)
 
 
 def test_a_classical_worker_does_not_import_the_training_stack(cluster: dict) -> None:
@@ -211,12 +217,9 @@ def test_a_classical_worker_does_not_import_the_training_stack(cluster: dict) ->
     assert found and all(v == [] for v in found.values()), found
 
 
-TORCH_GAP = ("kinematics.chain computes FK with pytorch-kinematics, which imports torch (~490 MB RSS on its own); "
-             "needs a numpy FK in kinematics/ (issue 12 item 3)")
-
-
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=TORCH_GAP)
 def test_a_classical_worker_does_not_import_torch(cluster: dict) -> None:
+    """Nor torch (~490 MB of RSS on its own): the pose path's forward kinematics is numpy; the differentiable
+    twin (pytorch-kinematics) is imported by calibration only, on first use."""
     from distributed import Client
 
     with Client(cluster["address"], timeout=60) as client:
