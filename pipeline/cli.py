@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from pipeline.cache import DEFAULT_MAX_GB
 from pipeline.version import project_version
 from schemas.errors import InputError
 
@@ -110,6 +111,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stage cache (default: .airexo-cache next to OUT, so never inside DATASET; a cache "
                         "inside DATASET is refused)")
     a.add_argument("--no-cache", action="store_true", help="keep stage outputs only for this run")
+    a.add_argument("--cache-max-gb", type=float, default=None, metavar="GB",
+                   help="at the end of a run, evict the least recently used entries of other runs until the "
+                        f"stage cache fits in GB (default {DEFAULT_MAX_GB:g}; this run's entries are always kept; "
+                        "inf: no limit)")
     a.add_argument("--visual", choices=("passthrough", "adapt"), default="adapt",
                    help="visual stage: adapt (default; stages.visual: human and exoskeleton removed, robot "
                         "rendered in with a z-test, depth adapted) or passthrough (recorded frames, for ablations)")
@@ -120,6 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a visual-adaptor option (dataset.yaml `visual:` section), e.g. refine=mask-only, "
                         "masks.segmenter=mediapipe, depth.denoise=true; repeatable")
     a.add_argument("--no-qa", action="store_true", help="skip the per-episode QA videos and contact sheets")
+    a.add_argument("--shard-episodes", type=int, default=None, metavar="N",
+                   help="workers write shard datasets of N episodes, merged with LeRobot's aggregation (0: two "
+                        "shards per worker; default: one in-order writer in this process, which keeps LeRobot "
+                        "and torch out of the workers)")
 
     p = sub.add_parser("push", parents=[common], help="upload a converted dataset to the Hugging Face Hub",
                        description="Upload DATASET_DIR with LeRobot's push_to_hub (needs a Hub token: "
@@ -150,9 +159,14 @@ def _adapt(args: argparse.Namespace) -> int:
         repo_id=args.repo_id, stages=_stage_list(args.stages), from_stage=args.from_stage,
         cache_dir=args.cache_dir, use_cache=not args.no_cache, visual=args.visual, quiet=args.quiet,
         qa=not args.no_qa, visual_options=tuple(args.visual_set), calibration=args.calibration,
+        cache_max_gb=args.cache_max_gb, shard_episodes=args.shard_episodes,
     )
     if args.workers is not None and args.workers < 0:
         raise InputError(f"expected 0 or more, got {args.workers}", key="--workers")
+    if args.shard_episodes is not None and args.shard_episodes < 0:
+        raise InputError(f"expected 0 or more, got {args.shard_episodes}", key="--shard-episodes")
+    if args.cache_max_gb is not None and not args.cache_max_gb >= 0:  # NaN too
+        raise InputError(f"expected 0 or more, got {args.cache_max_gb}", key="--cache-max-gb")
     adapt(args.dataset, args.out, opts, log=sys.stderr)  # today's stderr (a default arg binds the import's)
     return 0
 

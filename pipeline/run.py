@@ -37,10 +37,11 @@ from typing import IO, Any
 
 import numpy as np
 
-from pipeline.cache import StageCache, _json_default, hold_for_tests, pid_alive
+from pipeline.cache import StageCache, _json_default, pid_alive
 from pipeline.dag import (
     SCAN,
     EpisodeGraph,
+    EpisodeSource,
     PipelineSpec,
     RunContext,
     StageResult,
@@ -51,12 +52,24 @@ from pipeline.dag import (
 )
 from pipeline.executor import Executor, PathCheck, make_executor, peak_rss_mb
 from pipeline.progress import WRITE, ProgressDisplay
-from pipeline.report import EpisodeRecord, RunReport, uncertain_summary
+from pipeline.report import RunReport
+from pipeline.shards import (
+    EpisodeOutcome,
+    ShardPlan,
+    ShardWritten,
+    check_frame_size,
+    output_fps,
+    plan_shards,
+    shard_plans,
+    shard_tasks,
+    write_episode,
+    write_shard,
+)
 from pipeline.version import project_version
 from schemas.calibration import load_calibration
 from schemas.config import DatasetConfig, DatasetPaths, load_dataset_config
 from schemas.errors import InputError
-from stages.write import MIN_EPISODE_FRAMES, LeRobotWriter, airexo_metadata, episode_to_write
+from stages.write import LeRobotWriter, airexo_metadata, merge_shards
 
 DEFAULT_CACHE_NAME = ".airexo-cache"
 OWNER_FILE = "owner.json"
@@ -76,12 +89,17 @@ class AdaptOptions:
     from_stage: str | None = None
     cache_dir: Path | None = None
     use_cache: bool = True
+    cache_max_gb: float | None = None  # stage cache limit, enforced at the end of a run (None: 50 GB; inf: none)
     visual: str = "passthrough"
     encoder_threads: int | None = None
     quiet: bool = False
     calibration: Path | None = None  # e.g. `make calibrate`'s result; default DATASET/calibration.yaml
     visual_options: tuple[str, ...] = ()  # KEY=VALUE overrides of the dataset.yaml `visual:` section
     qa: bool = True  # per kept episode: qa/episode_<k>.mp4 (input | masks | adapted) and a contact sheet
+    # Sharded writing: episodes per shard dataset (each written by a worker, merged by LeRobot's
+    # aggregation); 0: about two shards per worker; None: the single in-order writer in this process.
+    # The output is the same either way (see pipeline.shards.plan_shards for why None is the default).
+    shard_episodes: int | None = None
 
 
 # ── inputs and output checks ────────────────────────────────────────
@@ -379,26 +397,21 @@ def jsonable(obj: Any) -> Any:
     return json.loads(json.dumps(obj, default=_json_default))
 
 
-def output_fps(config: DatasetConfig, stamps_ns: np.ndarray) -> int:
-    """The dataset's (integer) rate: ``fps`` from dataset.yaml, else the colour stream's median rate."""
-    if config.fps is not None:
-        return max(1, int(round(config.fps)))
-    dt = np.diff(np.asarray(stamps_ns, dtype=np.int64))
-    dt = dt[dt > 0]
-    if dt.size == 0:
-        raise InputError("cannot tell the frame rate of a single-frame episode; set fps in dataset.yaml",
-                         key="fps")
-    return max(1, int(round(1e9 / float(np.median(dt)))))
-
-
-# ── the sequential writer side ──────────────────────────────────────
+# ── the writer side: in order in this process, or shards written by the workers ──
 
 class EpisodeSink:
-    """Collects finished tasks; writes episodes in order as soon as each one and all before it are done."""
+    """Collects finished tasks and accounts for every episode at the writer, in episode order.
+
+    Without shards it writes each episode as soon as it and all before it are done (one writer,
+    LeRobot appends). With shards (``plans``) the workers write; each finished shard
+    (:class:`~pipeline.shards.ShardWritten`) is accounted for once all shards before it are, its
+    episodes renumbered to their place in the merged dataset and its QA files renamed to match.
+    """
 
     def __init__(self, spec: PipelineSpec, graphs: Sequence[EpisodeGraph], cache: StageCache, report: RunReport,
                  root: Path, repo_id: str, config: DatasetConfig, encoder_threads: int | None,
-                 log: IO[str] | None, qa_dir: Path | None = None, display: ProgressDisplay | None = None) -> None:
+                 log: IO[str] | None, qa_dir: Path | None = None, display: ProgressDisplay | None = None,
+                 plans: Sequence[ShardPlan] | None = None) -> None:
         self.spec, self.graphs, self.cache, self.report = spec, graphs, cache, report
         self.root, self.repo_id, self.config = root, repo_id, config
         self.encoder_threads = encoder_threads
@@ -410,6 +423,12 @@ class EpisodeSink:
         self.next = 0
         self.writer: LeRobotWriter | None = None
         self.intrinsics: Any = None
+        self.kept = 0  # episodes written so far (in order)
+        self.plans = list(plans) if plans is not None else None
+        self.shards: dict[int, ShardWritten] = {}
+        self.written_shards: list[ShardWritten] = []  # accounted for, in order, with episodes
+        self.fps: int | None = None
+        self.hw: tuple[int, int] | None = None
 
     def _print(self, text: str) -> None:
         self.display.line(text)
@@ -418,7 +437,10 @@ class EpisodeSink:
         """The writer's share of the progress: one episode written (or rejected: 0 s)."""
         self.display.observe(StageResult(WRITE, src.index, src.label, "", False, seconds, {"frames": frames}))
 
-    def on_result(self, res: StageResult) -> None:
+    def on_result(self, res: StageResult | ShardWritten) -> None:
+        if isinstance(res, ShardWritten):
+            self._shard_done(res)
+            return
         self.display.observe(res)
         timing = self.report.stage(res.stage)
         if res.cached:
@@ -430,88 +452,48 @@ class EpisodeSink:
         n = len(self.graphs)
         what = "cached" if res.cached else f"{res.seconds:.2f} s"
         self._print(f"[{res.stage:<15} {res.episode + 1:>3}/{n}] {res.label}: {res.frames} frames, {what}")
+        if self.plans is not None:
+            return  # the shard's write task writes it
         self.done[res.episode][res.stage] = res
         while self.next < n and len(self.done[self.next]) == self.n_stages:
             self._write(self.graphs[self.next])
             self.done[self.next] = {}  # drop the handles; the data stays in the cache
             self.next += 1
 
-    def _value(self, graph: EpisodeGraph, role: str) -> Any:
-        stage = self.spec.write_inputs.get(role)
-        return None if stage is None else self.cache.load(stage, graph.keys[stage])
-
     def _write(self, graph: EpisodeGraph) -> None:
-        src = graph.source
-        ingested = self._value(graph, "ingested")
-        verdict = self._value(graph, "verdict")
-        rec = EpisodeRecord(index=src.index, label=src.label, frames_in=int(ingested.frames_in),
-                            frames_ingested=int(ingested.n_frames),
-                            drops={k: int(v) for k, v in ingested.drops.items()})
+        outcome = write_episode(self.spec.write_inputs, self.cache, graph.source, graph.keys, self._writer_for,
+                                self.qa_dir)
+        self._account(graph.source, outcome)
+
+    def _account(self, src: EpisodeSource, outcome: EpisodeOutcome) -> None:
+        """One episode at the writer: its report record, the write timing, its progress line, its QA."""
+        rec = outcome.record
         self.report.episodes.append(rec)
-        if verdict is not None and not verdict.keep:
-            rec.reasons = list(verdict.reasons)
-            self._print(f"[{'write':<15} {src.index + 1:>3}/{len(self.graphs)}] {src.label}: rejected "
-                        f"({'; '.join(rec.reasons)})")
+        n = len(self.graphs)
+        written = outcome.written
+        if written is None:
+            self._print(f"[{'write':<15} {src.index + 1:>3}/{n}] {src.label}: rejected ({'; '.join(rec.reasons)})")
             self._written(src, 0, 0.0)
             return
-        visual = self._value(graph, "visual")
-        ep = episode_to_write(ingested, self._value(graph, "pose"), visual, verdict)
-        if ep.n_frames < MIN_EPISODE_FRAMES:
-            rec.reasons = [f"{ep.n_frames} frame(s) left after sampling; a LeRobot episode needs "
-                           f"{MIN_EPISODE_FRAMES}"]
-            self._print(f"[{'write':<15} {src.index + 1:>3}/{len(self.graphs)}] {src.label}: rejected "
-                        f"({rec.reasons[0]})")
-            self._written(src, 0, 0.0)
-            return
-        if self.writer is None:
-            self._open(ingested, ep.rgb.shape[1:3])
-        elif ep.rgb.shape[1:3] != (self.writer.height, self.writer.width):
-            raise InputError(f"frames are {ep.rgb.shape[2]}x{ep.rgb.shape[1]} (WxH) but earlier episodes are "
-                             f"{self.writer.width}x{self.writer.height}", file=ingested.source_file)
-        assert self.writer is not None
-        written = self.writer.add_episode(ep)
-        hold_for_tests("write")
-        rec.kept, rec.frames_out, rec.dataset_episode = True, written.frames, written.episode_index
+        self.kept += 1
         self.report.depth_px_beyond_range += written.depth_px_beyond_range
         timing = self.report.stage("write")
         timing.computed += 1
         timing.seconds += written.seconds
         timing.frames += written.frames
-        self._print(f"[{'write':<15} {src.index + 1:>3}/{len(self.graphs)}] {src.label}: {written.frames} frames, "
-                    f"{written.seconds:.2f} s -> episode {written.episode_index}")
+        self._print(f"[{'write':<15} {src.index + 1:>3}/{n}] {src.label}: {written.frames} frames, "
+                    f"{written.seconds:.2f} s -> episode {rec.dataset_episode}")
         self._written(src, written.frames, written.seconds)
-        if visual is not None and visual.robot_mask is not None and len(visual.robot_mask) == ingested.n_frames:
-            # how much the pasted robot changes between written frames (a learned refiner's flicker shows here)
-            from pipeline.qa import temporal_flicker
+        if outcome.qa is not None and self.qa_dir is not None:
+            video, sheet = outcome.qa
+            self.report.qa.append({"episode": rec.dataset_episode, "video": str(video.relative_to(self.qa_dir.parent)),
+                                   "sheet": str(sheet.relative_to(self.qa_dir.parent))})
 
-            kept = np.flatnonzero(verdict.frame_keep) if verdict is not None else None
-            rec.robot_flicker = round(temporal_flicker(visual.rgb, visual.robot_mask, kept), 3)
-        if visual is not None:
-            rec.camera_model = getattr(visual, "camera_model", None)
-        uncertain = getattr(visual, "uncertain_mask", None)
-        if uncertain is not None and len(uncertain) == ingested.n_frames:
-            rec.uncertain = uncertain_summary(uncertain)
-        if self.qa_dir is not None and visual is not None and visual.human_mask is not None:
-            self._write_qa(written.episode_index, ingested, visual)
-
-    def _write_qa(self, episode_index: int, ingested: Any, visual: Any) -> None:
-        """The episode's QA video and contact sheet (every ingested frame, before keyframe sampling)."""
-        from pipeline.qa import EpisodeQA
-
-        qa = EpisodeQA(self.qa_dir, f"episode_{episode_index:03d}", fps=self.report.fps or 10,
-                       n_frames=visual.rgb.shape[0])
-        uncertain = visual.uncertain_mask
-        if uncertain is not None and len(uncertain) != visual.rgb.shape[0]:
-            uncertain = None
-        for i in range(visual.rgb.shape[0]):
-            robot = None if visual.robot_mask is None else visual.robot_mask[i]
-            qa.add(i, ingested.rgb[i], visual.rgb[i], visual.human_mask[i], robot, visual.depth_mm[i],
-                   None if uncertain is None else uncertain[i])
-        video, sheet = qa.close()
-        self.report.qa.append({"episode": episode_index, "video": str(video.relative_to(self.qa_dir.parent)),
-                               "sheet": str(sheet.relative_to(self.qa_dir.parent))})
-
-    def _open(self, ingested: Any, hw: tuple[int, int]) -> None:
+    def _writer_for(self, ingested: Any, hw: tuple[int, int]) -> LeRobotWriter:
+        """The single writer, opened on the first kept episode (its rate and frame size are the dataset's)."""
+        if self.writer is not None:
+            check_frame_size(self.writer, hw, ingested.source_file)
+            return self.writer
         fps = output_fps(self.config, ingested.stamps_ns)
         self.report.fps = fps
         self.intrinsics = ingested.intrinsics
@@ -521,6 +503,56 @@ class EpisodeSink:
         self.writer = LeRobotWriter(self.root, repo_id=self.repo_id, fps=fps, arms=self.config.arm_names,
                                     height=hw[0], width=hw[1], max_episode_frames=longest,
                                     encoder_threads=self.encoder_threads, robot_type=self.config.robot_type)
+        return self.writer
+
+    # ── shards ──────────────────────────────────────────────────────
+    def _shard_done(self, shard: ShardWritten) -> None:
+        assert self.plans is not None
+        self.shards[shard.index] = shard
+        while self.next < len(self.plans) and self.next in self.shards:
+            self._account_shard(self.shards.pop(self.next))
+            self.next += 1
+
+    def _account_shard(self, shard: ShardWritten) -> None:
+        """A finished shard, after all before it: check it against the run, renumber its episodes."""
+        assert self.plans is not None
+        if shard.fps is not None:
+            if self.fps is None:  # the run's first kept episode: the dataset's rate, size, camera
+                self.fps, self.hw, self.intrinsics = shard.fps, shard.hw, shard.intrinsics
+                self.report.fps = shard.fps
+            elif shard.hw != self.hw:
+                assert shard.hw is not None and self.hw is not None
+                raise InputError(f"frames are {shard.hw[1]}x{shard.hw[0]} (WxH) but earlier episodes are "
+                                 f"{self.hw[1]}x{self.hw[0]}", file=shard.source_file)
+            elif shard.fps != self.fps:
+                # Its own first episode gave another rate (dataset.yaml sets none): a single writer would
+                # have written it at the run's rate; so does this rewrite (rare; here, in the driver).
+                self._print(f"[{'write':<15}] shard {shard.index}: rewriting at {self.fps} fps (its first episode "
+                            f"runs at {shard.fps})")
+                shard = write_shard(self.plans[shard.index], self.spec.write_inputs, self.cache, self.repo_id,
+                                    self.config, self.encoder_threads, self.fps)
+        offset = self.kept
+        for (src, _), outcome in zip(self.plans[shard.index].episodes, shard.outcomes, strict=True):
+            if outcome.written is not None:
+                assert outcome.record.dataset_episode is not None
+                final = offset + outcome.record.dataset_episode
+                outcome.record.dataset_episode = outcome.written.episode_index = final
+                if outcome.qa is not None and self.qa_dir is not None:
+                    outcome.qa = self._move_qa(outcome.qa, final)
+            self._account(src, outcome)
+        if shard.kept:
+            self.written_shards.append(shard)
+            self.report.stage("write").seconds += shard.finalize_seconds
+
+    def _move_qa(self, files: tuple[Path, Path], episode: int) -> tuple[Path, Path]:
+        """A shard's QA files, named by the episode's index in the merged dataset."""
+        assert self.qa_dir is not None
+        self.qa_dir.mkdir(parents=True, exist_ok=True)
+        stem = f"episode_{episode:03d}"
+        video, sheet = self.qa_dir / f"{stem}.mp4", self.qa_dir / f"{stem}_sheet.png"
+        os.replace(files[0], video)
+        os.replace(files[1], sheet)
+        return video, sheet
 
     def abort(self) -> None:
         if self.writer is not None:
@@ -641,25 +673,41 @@ def _adapt_locked(dataset: Path, out: Path, opts: AdaptOptions, spec: PipelineSp
                              + (", cached" if res.cached else f", {res.seconds:.2f} s"))
 
             scan_tasks = build_scan_graph(spec.scan, ctx, cache, recordings, hashes, SCAN in forced)
+            cache.claim((SCAN, key) for key, _ in scan_tasks)  # in use: no other run's eviction takes them
             ex.run([[task for _, task in scan_tasks]], on_scan)
             ordered = [scan_results[key] for key, _ in scan_tasks]
             sources = episode_sources(spec.scan, cache, ordered, recordings)
             if not sources:
                 raise InputError("the recordings hold no episodes", file=paths.recordings_dir)
             graphs = build_episode_graphs(spec, ctx, cache, sources, forced)
+            cache.claim((stage, key) for g in graphs for stage, key in g.keys.items())
             root = staging / "dataset"
+            shards = plan_shards(len(graphs), opts.shard_episodes, getattr(ex, "n_workers", 1))
+            if shards is not None and not _workers_write_staging(ex, staging, forced=bool(opts.shard_episodes)):
+                display.line("the dask workers cannot write beside OUT; writing the dataset in this process")
+                shards = None
+            plans = None if shards is None else shard_plans(
+                shards, [(g.source, g.keys) for g in graphs], staging / "shards", opts.qa)
+            # Shards: their QA files are gathered beside the merged dataset and moved in after the merge.
+            qa_dir = None if not opts.qa else root / "qa" if plans is None else staging / "qa"
             sink = EpisodeSink(spec, graphs, cache, report, root, repo_id, config, opts.encoder_threads,
-                               None if opts.quiet else log, qa_dir=root / "qa" if opts.qa else None,
-                               display=display)
+                               None if opts.quiet else log, qa_dir=qa_dir, display=display, plans=plans)
             display.start(len(graphs))
-            ex.run([g.tasks for g in graphs], sink.on_result)
+            groups = [g.tasks for g in graphs]
+            if plans is not None:
+                # The rate is the run's when dataset.yaml sets it; else each shard takes its own and the
+                # sink rewrites one that differs from the run's first kept episode.
+                fps = output_fps(config, np.zeros(0)) if config.fps is not None else None
+                groups += [[task] for task in shard_tasks(plans, graphs, spec.write_inputs, cache, repo_id, config,
+                                                           opts.encoder_threads, fps)]
+            ex.run(groups, sink.on_result)
             measure = getattr(ex, "peak_rss_mb", None)  # while the workers are still there
             report.peak_rss_mb = dict(measure()) if measure is not None else {}
         finally:
             display.close()
             if own:
                 ex.close()
-        if sink.writer is None:
+        if not sink.kept:
             reasons = "; ".join(f"{e.label}: {', '.join(e.reasons)}" for e in report.rejected)
             raise InputError(f"no episode was kept ({reasons})")
         provenance = {
@@ -672,10 +720,19 @@ def _adapt_locked(dataset: Path, out: Path, opts: AdaptOptions, spec: PipelineSp
         }
         meta = airexo_metadata(sink.intrinsics, calibration, config.arm_names, provenance)
         t_fin = time.perf_counter()
-        sink.writer.finalize(meta)
+        if sink.writer is not None:
+            sink.writer.finalize(meta)
+        else:
+            merge_shards([s.root for s in sink.written_shards], root, repo_id=repo_id, airexo_meta=meta)
+            for shard in sink.written_shards:  # merged: free their space before the report and the rename
+                shutil.rmtree(shard.root, ignore_errors=True)
+            if qa_dir is not None and qa_dir.is_dir():
+                os.replace(qa_dir, root / "qa")
         report.stage("write").seconds += time.perf_counter() - t_fin
         report.wall_s = time.perf_counter() - t_start
         report.peak_rss_mb = {"driver": peak_rss_mb(), **report.peak_rss_mb}
+        if opts.use_cache:  # least recently used entries of other runs go; its size into the report
+            report.cache = cache.finish_run(opts.cache_max_gb)
         report.write(root)
         _swap_into_place(root, out, staging, opts.overwrite)
     except BaseException:
@@ -714,6 +771,26 @@ def _preflight(ex: Executor, cache_dir: Path, paths: DatasetPaths, recordings: S
                                     for r in [*recordings, *([paths.reference_mcap] if paths.reference_mcap else [])])))
     finally:
         probe.unlink(missing_ok=True)
+
+
+def _workers_write_staging(ex: Executor, staging: Path, *, forced: bool) -> bool:
+    """Whether every worker can write shards into the staging folder beside OUT (a probe, as in
+    :func:`_preflight`). Without sharding OUT is written by this process only, so a cluster that does
+    not see OUT's folder still converts (with one writer); unless shards were asked for: then it fails."""
+    check = getattr(ex, "preflight", None)
+    if check is None:
+        return True
+    probe = staging / f".airexo-probe-{uuid.uuid4().hex[:8]}"
+    probe.write_text("probe")
+    try:
+        check(PathCheck(writable={"staging folder beside OUT": (str(staging), probe.name)}))
+    except InputError:
+        if forced:
+            raise
+        return False
+    finally:
+        probe.unlink(missing_ok=True)
+    return True
 
 
 def _swap_into_place(root: Path, out: Path, staging: Path, overwrite: bool) -> None:

@@ -22,7 +22,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -349,13 +349,20 @@ class LeRobotWriter:
             return self.summary
         if not self.summary.episodes:
             raise ValueError("no episodes were written")
+        self.finalize_shard()
+        finish_metadata(self.root, airexo_meta)
+        return self.summary
+
+    def finalize_shard(self) -> WriteSummary:
+        """Flush LeRobot and check every video's length, but add none of our metadata: a shard of a
+        sharded run, which :func:`merge_shards` merges (and completes) with the others."""
+        if self._finalized:
+            return self.summary
+        if not self.summary.episodes:
+            raise ValueError("no episodes were written")
         self._ds.finalize()
         self._finalized = True
         check_video_lengths(self.root)
-        name_all_features(self.root)
-        store_camera_info(self.root, airexo_meta)
-        path = self.root / AIREXO_META_PATH
-        path.write_text(json.dumps(airexo_meta, indent=2, sort_keys=False) + "\n")
         return self.summary
 
     def abort(self) -> None:
@@ -372,6 +379,15 @@ class LeRobotWriter:
             self._ds.finalize()
         except Exception:  # noqa: BLE001 - aborting after an error already; root is deleted anyway
             logger.debug("LeRobot finalize during abort failed", exc_info=True)
+
+
+def finish_metadata(root: Path, airexo_meta: dict[str, Any]) -> None:
+    """Our part of a finished dataset's metadata: every feature named, the camera geometry in the
+    camera features' ``info``, and ``meta/airexo.json``."""
+    name_all_features(root)
+    store_camera_info(root, airexo_meta)
+    path = root / AIREXO_META_PATH
+    path.write_text(json.dumps(airexo_meta, indent=2, sort_keys=False) + "\n")
 
 
 def check_video_lengths(root: Path) -> None:
@@ -440,3 +456,128 @@ def write_dataset(
         for ep in episodes:
             writer.add_episode(ep)
         return writer.finalize(airexo_meta)
+
+
+def merge_shards(shards: Sequence[Path], root: str | Path, *, repo_id: str, airexo_meta: dict[str, Any]) -> None:
+    """Merge shard datasets (each finalized with ``LeRobotWriter.finalize_shard``), in order, into a new
+    dataset at ``root`` with LeRobot's own aggregation, then add our metadata as ``finalize`` does.
+
+    LeRobot concatenates the shards' videos without re-encoding them (the packets a single writer
+    would have written) and renumbers ``index``/``episode_index``/``task_index`` (tasks numbered in
+    order of first appearance, as a single writer does). Two things it gets wrong are put right
+    here: it writes the data parquet through pandas, dropping the ``fixed_size_list`` types and the
+    ``huggingface`` schema metadata LeRobot's writer gives them (:func:`_restore_data_schema`), and it
+    aggregates ``meta/stats.json`` from the shards' own stats, whose ``index``/``episode_index``
+    describe each shard's numbering, not the merged one (:func:`_stats_from_episodes`).
+    """
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    root = Path(root)
+    shards = [Path(s) for s in shards]
+    if not shards:
+        raise ValueError("no shards to merge")
+    with _quiet_tqdm():
+        aggregate_datasets(repo_ids=[repo_id] * len(shards), aggr_repo_id=repo_id, roots=shards, aggr_root=root)
+    _restore_data_schema(root, shards[0])
+    _renumbered_episode_stats(root)
+    _stats_from_episodes(root)
+    check_video_lengths(root)
+    finish_metadata(root, airexo_meta)
+
+
+def _restore_data_schema(root: Path, like: Path) -> None:
+    """Rewrite the data parquet files of ``root`` with the schema LeRobot's writer gave ``like``'s
+    (same features): same values, one row group per episode as before."""
+    import pyarrow.parquet as pq
+    from lerobot.datasets.io_utils import write_table_one_row_group_per_episode
+
+    schema = pq.read_schema(next(iter(sorted((like / "data").glob("*/*.parquet")))))
+    for path in sorted((root / "data").glob("*/*.parquet")):
+        table = pq.read_table(path)
+        if table.schema.equals(schema, check_metadata=True):
+            continue
+        tmp = path.with_name(path.name + ".tmp")
+        write_table_one_row_group_per_episode(table.select(schema.names).cast(schema), tmp)
+        os.replace(tmp, path)
+
+
+RENUMBERED = ("index", "episode_index", "task_index")
+"""The columns LeRobot's aggregation renumbers (their per-episode stats describe the shard's numbering)."""
+
+
+def _renumbered_episode_stats(root: Path) -> None:
+    """The per-episode stats of the renumbered columns, computed from the merged values as LeRobot's
+    writer computes them (``compute_episode_stats``). LeRobot's aggregation shifts the shard's stats
+    instead, which is not the same: its quantiles are approximate and not shift-invariant (an
+    episode's ``index`` median moves by 0.007), and it recomputes ``task_index`` per task, not per frame."""
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from lerobot.datasets.compute_stats import compute_episode_stats
+
+    info = json.loads((root / "meta" / "info.json").read_text())
+    features = {k: info["features"][k] for k in RENUMBERED if k in info["features"]}
+    data = pd.concat([pq.read_table(f, columns=list(features)).to_pandas()
+                      for f in sorted((root / "data").glob("*/*.parquet"))], ignore_index=True)
+    by_episode = {int(k): g for k, g in data.groupby("episode_index", sort=False)}
+    for path in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+        table = pq.read_table(path)
+        columns: dict[str, list[Any]] = {}
+        for episode in table.column("episode_index").to_pylist():
+            values = by_episode[int(episode)]
+            stats = compute_episode_stats({k: values[k].to_numpy() for k in features}, features)
+            for key, per_stat in stats.items():
+                for stat, value in per_stat.items():
+                    columns.setdefault(f"stats/{key}/{stat}", []).append(np.asarray(value).reshape(-1).tolist())
+        for name, cells in columns.items():
+            i = table.schema.get_field_index(name)
+            if i >= 0:
+                table = table.set_column(i, table.schema.field(i), pa.array(cells, type=table.schema.field(i).type))
+        pq.write_table(table, path)
+
+
+def _stats_from_episodes(root: Path) -> None:
+    """``meta/stats.json`` as a single writer makes it: LeRobot's ``aggregate_stats`` folded over the
+    per-episode stats of ``meta/episodes`` in episode order (those LeRobot's aggregation shifted to the
+    merged numbering). Equal to a single writer's up to floating-point rounding (the stored
+    per-episode stats are read back from parquet; about 1e-9 relative, on ``std``)."""
+    import pandas as pd
+    from lerobot.datasets.compute_stats import aggregate_stats
+    from lerobot.datasets.io_utils import write_stats
+
+    info = json.loads((root / "meta" / "info.json").read_text())
+    pictures = {k for k, f in info["features"].items() if f.get("dtype") in ("video", "image")}
+    episodes = pd.concat([pd.read_parquet(f) for f in sorted((root / "meta" / "episodes").glob("*/*.parquet"))],
+                         ignore_index=True).sort_values("episode_index")
+    columns = [c for c in episodes.columns if c.startswith("stats/")]
+    stats: dict[str, dict[str, np.ndarray]] | None = None
+    for row in episodes[columns].to_dict("records"):
+        ep: dict[str, dict[str, np.ndarray]] = {}
+        for column, value in row.items():
+            _, key, stat = column.split("/", 2)
+            # parquet gives nested lists back as object arrays of arrays: make them one array
+            arr = np.array(np.asarray(value).tolist(), dtype=np.int64 if stat == "count" else np.float64)
+            if key in pictures and stat != "count":
+                arr = arr.reshape(-1, 1, 1)  # per channel, as LeRobot's image stats are shaped
+            ep.setdefault(key, {})[stat] = arr
+        stats = ep if stats is None else aggregate_stats([stats, ep])
+    if stats is not None:
+        write_stats(stats, root)
+
+
+@contextlib.contextmanager
+def _quiet_tqdm() -> Iterator[None]:
+    """No progress bars from LeRobot's aggregation (it draws three per merge on stderr)."""
+    import tqdm
+
+    original = tqdm.tqdm.__init__
+
+    def quiet(self: Any, *args: Any, **kwargs: Any) -> None:
+        kwargs["disable"] = True
+        original(self, *args, **kwargs)
+
+    tqdm.tqdm.__init__ = quiet  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        tqdm.tqdm.__init__ = original  # type: ignore[method-assign]
