@@ -28,10 +28,12 @@ from typing import Any
 from .compare_baselines import METRICS, SAMPLE_WORKSPACE_MAX, SAMPLE_WORKSPACE_MIN
 from .compare_baselines import main as compare_main
 
-#: RISE-2 arguments of the learning run on top of the `light` preset. The point-cloud augmentation (on by
-#: default, as published) is switched off: at a CPU budget of a few thousand samples it mostly slows the fit;
-#: pass --rise2-arg=--policy.point_aug=true to train as published.
-DEFAULT_RISE2_ARGS = ("--policy.point_aug=false",)
+#: RISE-2 arguments of the learning run on top of the `light` preset. The head predicts the clean chunk
+#: (`sample`) instead of the noise (`epsilon`, as published): at a CPU budget of a few hundred steps an
+#: epsilon head has not begun to denoise, and its DDIM samples are noise (measured at 300 steps: 310 mm /
+#: 120 deg held-out error, i.e. random rotations; `sample`: 139 mm / 19 deg with the published point-cloud
+#: augmentation on). Pass --rise2-arg=--policy.prediction_type=epsilon for the published objective.
+DEFAULT_RISE2_ARGS = ("--policy.prediction_type=sample",)
 
 
 def summarise(results: dict[str, Any], wall_s: float) -> dict[str, Any]:
