@@ -381,17 +381,20 @@ def _closer_in_colour(rgb: np.ndarray, pixels: np.ndarray, region_a: np.ndarray,
     for box, own in _cluster_boxes(pixels, window_px):
         img = rgb[box].astype(np.float32)
         k = (window_px, window_px)
-        means = []
-        for region in (region_a[box], region_b[box]):
-            w = region.astype(np.float32)
-            total = cv2.blur(img * w[..., None], k)
-            count = cv2.blur(w, k)[..., None]
-            means.append(np.where(count > 0, total / np.maximum(count, 1e-6), np.inf))
         p = np.zeros(img.shape[:2], dtype=bool)
         p[own] = pixels[box][own]  # this cluster's pixels only: another's window may be cut at the box edge
-        dist_a = np.sum((img - means[0]) ** 2, axis=-1)
-        dist_b = np.sum((img - means[1]) ** 2, axis=-1)
-        out[box] |= p & (dist_a < dist_b)
+        idx = np.flatnonzero(p)  # the window sums are images; means and distances are needed at these only
+        img_p = img.reshape(-1, 3)[idx]
+        dist = []
+        for region in (region_a[box], region_b[box]):
+            w = region.astype(np.float32)
+            total = cv2.blur(img * w[..., None], k).reshape(-1, 3)[idx]
+            count = cv2.blur(w, k).reshape(-1, 1)[idx]
+            mean = np.where(count > 0, total / np.maximum(count, 1e-6), np.inf)
+            dist.append(np.sum((img_p - mean) ** 2, axis=-1))
+        closer = np.zeros(p.shape, dtype=bool)
+        closer.ravel()[idx[dist[0] < dist[1]]] = True
+        out[box] |= closer
     return out
 
 
@@ -430,13 +433,14 @@ def depth_edges(depth_mm: np.ndarray, tol_mm: float, tol_frac: float) -> np.ndar
     """
     d = np.ascontiguousarray(depth_mm, dtype=np.uint16)
     tol = cv2.addWeighted(d, float(tol_frac), d, 0.0, float(tol_mm), dtype=cv2.CV_16U)
+    zero = np.zeros(d.shape, dtype=np.uint16)  # compared with an image: OpenCV's scalar comparison is 25x slower
     out = np.zeros(d.shape, dtype=np.uint8)
-    for a, b, ta, tb, oa, ob in (
-        (d[:, 1:], d[:, :-1], tol[:, 1:], tol[:, :-1], out[:, 1:], out[:, :-1]),
-        (d[1:, :], d[:-1, :], tol[1:, :], tol[:-1, :], out[1:, :], out[:-1, :]),
+    for a, b, ta, tb, z, oa, ob in (
+        (d[:, 1:], d[:, :-1], tol[:, 1:], tol[:, :-1], zero[:, 1:], out[:, 1:], out[:, :-1]),
+        (d[1:, :], d[:-1, :], tol[1:, :], tol[:-1, :], zero[1:, :], out[1:, :], out[:-1, :]),
     ):
         jump = cv2.compare(cv2.absdiff(a, b), cv2.min(ta, tb), cv2.CMP_GT)
-        jump &= cv2.compare(cv2.min(a, b), 0, cv2.CMP_GT)
+        jump &= cv2.compare(cv2.min(a, b), z, cv2.CMP_GT)
         oa |= jump
         ob |= jump
     return out > 0
@@ -447,7 +451,8 @@ def same_surface_neighbours(region: np.ndarray, pixels: np.ndarray, depth_mm: np
     """``pixels`` with a 4-neighbour in ``region`` on the same surface (depths within the edge tolerance):
     gives a depth edge's rim pixels back to the surface they belong to, not to the one across the edge.
 
-    Works on the (sparse) ``pixels`` by flat index, not on whole images.
+    Works on the (sparse) ``pixels`` by flat index, not on whole images. For several regions asked of
+    the same pixels, :class:`SurfaceNeighbours` finds the neighbours once.
     """
     h, w = region.shape
     out = np.zeros(region.shape, dtype=bool)
@@ -469,6 +474,41 @@ def same_surface_neighbours(region: np.ndarray, pixels: np.ndarray, depth_mm: np
     return out
 
 
+class SurfaceNeighbours:
+    """The 4-neighbours of a fixed set of (sparse) pixels that lie on the same surface: both valid, depths
+    within ``tol_mm + tol_frac * z`` of each other (z the nearer, mm), as :func:`same_surface_neighbours`.
+
+    Built once, it answers "which of the pixels touch this region" with one gather per direction: the
+    scene rule asks that three times of the same depth-edge rim (:meth:`HumanMasker._scene_people`).
+    """
+
+    def __init__(self, pixels: np.ndarray, depth_mm: np.ndarray, tol_mm: float, tol_frac: float) -> None:
+        h, w = pixels.shape
+        self.idx = np.flatnonzero(pixels)  # the pixels' flat indices
+        flat_d = depth_mm.ravel()
+        d_i = flat_d[self.idx].astype(np.int32)
+        row, col = np.divmod(self.idx, w)
+        # per direction: positions in ``idx`` of the pixels whose neighbour there is in the image and on
+        # the same surface, and that neighbour's flat index
+        self._links: list[tuple[np.ndarray, np.ndarray]] = []
+        for offset, inside in ((1, col < w - 1), (-1, col > 0), (w, row < h - 1), (-w, row > 0)):
+            pos = np.flatnonzero(inside)
+            j = self.idx[pos] + offset
+            d_j = flat_d[j].astype(np.int32)
+            d_self = d_i[pos]
+            same = (d_j > 0) & (np.abs(d_self - d_j) <= tol_mm + tol_frac * np.minimum(d_self, d_j))
+            self._links.append((pos[same], j[same]))
+
+    def touching(self, region: np.ndarray) -> np.ndarray:
+        """(len(idx),) bool: the pixels with a same-surface 4-neighbour in ``region`` (an image of the
+        same shape; a contiguous one is read without a copy)."""
+        flat_r = region.ravel()
+        hit = np.zeros(self.idx.size, dtype=bool)
+        for pos, j in self._links:
+            hit[pos[flat_r[j]]] = True
+        return hit
+
+
 def close_gaps(mask: np.ndarray, max_hole_px: int = 0) -> np.ndarray:
     """Pixels outside ``mask`` that a 3x3 closing adds (seams up to two pixels wide), plus every region of
     at most ``max_hole_px`` pixels that ``mask`` encloses (a patch of missing depth inside a sleeve)."""
@@ -479,16 +519,33 @@ def close_gaps(mask: np.ndarray, max_hole_px: int = 0) -> np.ndarray:
     m = _as_u8(np.ascontiguousarray(mask[box]))
     closed = cv2.morphologyEx(m, cv2.MORPH_CLOSE, _SQUARE, borderType=cv2.BORDER_CONSTANT, borderValue=0)
     if max_hole_px > 0:
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(1 - closed, connectivity=4)
-        # the box is padded, so whatever is outside the mask's outline touches the box border
-        small = (stats[:, cv2.CC_STAT_AREA] <= max_hole_px)
-        small &= (stats[:, cv2.CC_STAT_LEFT] > 0) & (stats[:, cv2.CC_STAT_TOP] > 0)
-        small &= (stats[:, cv2.CC_STAT_LEFT] + stats[:, cv2.CC_STAT_WIDTH] < m.shape[1])
-        small &= (stats[:, cv2.CC_STAT_TOP] + stats[:, cv2.CC_STAT_HEIGHT] < m.shape[0])
-        if small[1:].any():
-            closed = closed | small[labels].astype(np.uint8)
+        holes = enclosed(1 - closed)
+        hole_box = bbox(holes)
+        if hole_box is not None:
+            # labelling only the holes' box (the mask's outline is most of the frame), and their areas
+            # counted on their own pixels (a few hundred): a third of the cost of the labelling's statistics
+            crop = _as_u8(holes[hole_box])
+            _, labels = cv2.connectedComponents(crop, connectivity=4)
+            idx = np.flatnonzero(crop)
+            lab = labels.ravel()[idx]
+            small = np.bincount(lab) <= max_hole_px
+            fill = np.zeros(crop.shape, np.uint8)
+            fill.ravel()[idx[small[lab]]] = 1
+            closed[hole_box] |= fill
     out[box] = closed > m
     return out
+
+
+def enclosed(outside: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels of the 0/1 uint8 image ``outside`` that are not 4-connected to its border
+    through other such pixels (the holes a shape encloses, for ``outside`` = 1 off the shape).
+
+    One flood fill from a one-pixel frame around the image: about a tenth of the cost of labelling
+    every component of ``outside`` and testing which ones touch the border.
+    """
+    framed = cv2.copyMakeBorder(outside, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=1)
+    cv2.floodFill(framed, None, (0, 0), 0, flags=4)
+    return framed[1:-1, 1:-1].view(bool)
 
 
 def in_front_of_render(pixels: np.ndarray, render_depth_m: np.ndarray, depth_mm: np.ndarray,
@@ -526,15 +583,25 @@ def free_exo_ring(ring: np.ndarray, objects: np.ndarray, exo_silhouette: np.ndar
     holes = r & (d == 0)  # a stereo shadow on the object beside a link: the colour decides
     front = np.ascontiguousarray(objects[box])
     freed = np.zeros(r.shape, dtype=bool)
+    near_box: tuple[slice, slice] = (slice(0, r.shape[0]), slice(0, r.shape[1]))
     for _ in range(steps):
-        near = r & ~freed & cv2.dilate(_as_u8(front), _CROSS).view(bool)
+        # after the first step the front is the last step's pixels: the next step lies in their box grown
+        # by one, so the step is tested there, not on the whole ring's box (identical: nothing beyond it
+        # touches the front)
+        fr = front[near_box]
+        near = r[near_box] & ~freed[near_box] & cv2.dilate(_as_u8(fr), _CROSS).view(bool)
         if not near.any():
             break
-        step = same_surface_neighbours(front, near, d, tol_mm, tol_frac) | (near & holes)
-        if not step.any():
+        step = same_surface_neighbours(fr, near, d[near_box], tol_mm, tol_frac) | (near & holes[near_box])
+        step_box = bbox(step)
+        if step_box is None:
             break
-        freed |= step
-        front = step
+        freed[near_box] |= step
+        front = np.zeros(r.shape, dtype=bool)
+        front[near_box] = step
+        y0, x0 = near_box[0].start, near_box[1].start  # the step's box, in the ring's box, grown by one
+        near_box = (slice(max(0, y0 + step_box[0].start - 1), min(r.shape[0], y0 + step_box[0].stop + 1)),
+                    slice(max(0, x0 + step_box[1].start - 1), min(r.shape[1], x0 + step_box[1].stop + 1)))
     if freed.any():
         out[box] = freed
         out &= _closer_in_colour(rgb, out, objects, exo_silhouette, 2 * steps + 3)
@@ -556,6 +623,7 @@ class DepthStability:
         self.tol_mm, self.tol_frac = float(tol_mm), float(tol_frac)
         self._prev = np.zeros((height, width), dtype=np.uint16)
         self._count = np.zeros((height, width), dtype=np.uint8)
+        self._ones = np.ones((height, width), dtype=np.uint8)  # OpenCV adds an image 15x faster than a scalar
         self._first = True
 
     def update(self, depth_mm: np.ndarray) -> np.ndarray:
@@ -570,7 +638,8 @@ class DepthStability:
             # the reading itself, more than the tolerance; two missing readings differ by 0 (still)
             tol = cv2.addWeighted(d, self.tol_frac, d, 0.0, self.tol_mm, dtype=cv2.CV_16U)
             still = cv2.compare(cv2.absdiff(d, self._prev), tol, cv2.CMP_LE)  # 255 still, 0 moved
-            cv2.min(cv2.add(self._count, 1), still, dst=self._count)  # count + 1 where still, else 0
+            # count + 1 (saturating) where still, else 0
+            cv2.min(cv2.add(self._count, self._ones), still, dst=self._count)
         np.copyto(self._prev, d)
         return self._count
 
@@ -789,9 +858,9 @@ class HumanMasker:
         human = hands | exo
         if still is not None and cfg.plate_tol > 0:
             # learn the scene where it lies still and no person is: what the dilation ring is compared with
-            learn = cv2.compare(still, PLATE_STILL_FRAMES, cv2.CMP_GE)
-            np.copyto(learn, 0, where=human)
-            cv2.copyTo(rgb, learn, self._plate)
+            learn = still >= PLATE_STILL_FRAMES  # (numpy: OpenCV's comparison with a scalar is 25x slower)
+            learn &= ~human
+            cv2.copyTo(rgb, learn.view(np.uint8), self._plate)
             np.logical_or(self._plate_ok, learn, out=self._plate_ok)
         return MaskResult(human=human, exo=exo, hands=hands & ~exo, uncertain=uncertain)
 
@@ -831,7 +900,8 @@ class HumanMasker:
         if box is None:
             self._remember_objects(objects_out, depth_mm, protected)
             return human
-        d, e, w_all = depth_mm[box], exo[box], weak_fg[box]
+        d = np.ascontiguousarray(depth_mm[box])  # one copy: every test below reads it
+        e, w_all = exo[box], weak_fg[box]
         c = w_all & ~e
         prot = None if protected is None else protected[box]
         if prot is not None:
@@ -842,36 +912,56 @@ class HumanMasker:
         if n <= 1:
             self._remember_objects(objects_out, depth_mm, protected)
             return human
+        # Per-surface counts and the surfaces' images are taken on the surfaces' own pixels (``sel``, flat
+        # in the box; ``full``, the same pixels flat in the frame: a fifth of the box), by gathers, not by
+        # box-sized masks: the same numbers, at a fraction of the cost. Label 0 (no surface) counts no pixel.
+        sel = np.flatnonzero(core)
+        lab = labels.ravel()[sel]
+        rows, cols = np.divmod(sel, core.shape[1])
+        full = (rows + box[0].start) * cand.shape[1] + (cols + box[1].start)
 
-        def count(px: np.ndarray) -> np.ndarray:
-            return np.bincount(labels[px], minlength=n)
+        def count(where: np.ndarray) -> np.ndarray:
+            """Surface pixels per label where ``where`` (bool, at ``sel``) holds."""
+            return np.bincount(lab[where], minlength=n)
 
-        area = count(core & cand[box])  # pixels clearly in front
-        contact = count(scene_contact(core, (d > 0) & ~w_all & ~e))
+        def at(image: np.ndarray) -> np.ndarray:
+            """A frame-sized image at the surfaces' pixels."""
+            return image.ravel()[full]
+
+        def touching(scene_px: np.ndarray) -> np.ndarray:
+            """At the surfaces' pixels: a 4-neighbour in ``scene_px`` (box-sized), as :func:`scene_contact`."""
+            return cv2.dilate(_as_u8(scene_px), _CROSS).view(bool).ravel()[sel]
+
+        def paint(table: np.ndarray) -> np.ndarray:
+            """The box image of a per-label bool ``table`` (False off the surfaces, as ``table[0]`` is)."""
+            out = np.zeros(core.shape, dtype=bool)
+            out.ravel()[sel] = table[lab]
+            return out
+
+        area = count(at(cand))  # pixels clearly in front
+        contact = count(touching((d > 0) & ~w_all & ~e))
         person = contact < cfg.min_contact_px  # floats in front of the scene: nothing holds it up
-        person |= count(core & seeds[box]) > 0  # at the exoskeleton's handles
+        person |= count(at(seeds)) > 0  # at the exoskeleton's handles
         held = np.zeros(n, dtype=bool)
         if prot is not None and prot.any():
-            held = count(scene_contact(core, prot)) > 0
-        size = np.bincount(labels.ravel(), minlength=n)
+            held = count(touching(prot)) > 0
+        size = np.bincount(lab, minlength=n)
+        size[0] = core.size - sel.size  # the box's pixels on no surface (as a count of every label gives)
         remembered = np.zeros(n, dtype=bool)
         if self._objects_prev is not None:
             # at the same depth as then (within the edge tolerance, whole mm; OpenCV uint16: 5x numpy int32)
-            d16 = np.ascontiguousarray(d)
-            tol = cv2.addWeighted(d16, cfg.edge_tol_frac, d16, 0.0, cfg.edge_tol_mm, dtype=cv2.CV_16U)
-            near = cv2.compare(cv2.absdiff(d16, np.ascontiguousarray(self._objects_depth_prev[box])), tol,
+            tol = cv2.addWeighted(d, cfg.edge_tol_frac, d, 0.0, cfg.edge_tol_mm, dtype=cv2.CV_16U)
+            near = cv2.compare(cv2.absdiff(d, np.ascontiguousarray(self._objects_depth_prev[box])), tol,
                                cv2.CMP_LE)
-            same = core & self._objects_prev[box] & (near > 0)
+            same = at(self._objects_prev) & (near.ravel()[sel] > 0)
             remembered = 2 * count(same) >= size
         person &= ~(held | remembered)
         tall = np.zeros(n, dtype=bool)
         too_tall = np.zeros(n, dtype=bool)
         if self._height_a is not None and self.support is not None:
             # height above the table (m) = depth * a + offset, on the surfaces' pixels only
-            sel = np.flatnonzero(core)
-            height_m = d.ravel()[sel] * (np.float32(1e-3) * self._height_a[box].ravel()[sel])
+            height_m = d.ravel()[sel] * (np.float32(1e-3) * at(self._height_a))
             height_m += np.float32(self.support.offset_m)
-            lab = labels.ravel()[sel]
             too_tall[lab[height_m > cfg.object_max_height_m]] = True
             tall[lab[height_m > cfg.uncertain_height_frac * cfg.object_max_height_m]] = True
         person |= too_tall
@@ -892,8 +982,8 @@ class HumanMasker:
         if small.any():
             # ... unless it lies against a person or the exoskeleton (a pocket of hand between two links),
             # or floats at the image border (a fingertip entering the picture)
-            near = dilate(person[labels] | e, max(cfg.bridge_px, 1))
-            pocket = small & (area > 0) & ((count(core & near) > 0) | (border & (contact < cfg.min_contact_px)))
+            near = dilate(paint(person) | e, max(cfg.bridge_px, 1))
+            pocket = small & (area > 0) & ((count(near.ravel()[sel]) > 0) | (border & (contact < cfg.min_contact_px)))
             pocket &= ~(held | remembered)
             pocket[0] = False
             person |= pocket
@@ -902,13 +992,15 @@ class HumanMasker:
         kept[0] = False
         barely = (contact >= cfg.min_contact_px) & (contact < 2 * cfg.min_contact_px)  # rests on a few pixels only
         # a kept surface a quarter of which was a person a moment ago is the likeliest miss
-        was_person = 4 * count(core & (self._age[box] < cfg.persist_frames)) >= size
-        people = person[labels]
-        kept_px = kept[labels]
+        was_person = 4 * count(at(self._age) < cfg.persist_frames) >= size
+        people = paint(person)
+        kept_px = paint(kept)
         # rim pixels of a depth edge go to the surface they continue (a hand's outline is the hand)
+        rim_nb = SurfaceNeighbours(rim, d, cfg.edge_tol_mm, cfg.edge_tol_frac)
         for _ in range(2):  # twice: a corner's rim pixel touches its surface only through other rim pixels
-            people |= same_surface_neighbours(people, rim, d, cfg.edge_tol_mm, cfg.edge_tol_frac)
-        kept_px |= same_surface_neighbours(kept_px, rim & ~people, d, cfg.edge_tol_mm, cfg.edge_tol_frac)
+            people.ravel()[rim_nb.idx[rim_nb.touching(people)]] = True
+        to_kept = rim_nb.touching(kept_px) & ~people.ravel()[rim_nb.idx]
+        kept_px.ravel()[rim_nb.idx[to_kept]] = True
         # what is left of the rim (a grazing face a pixel wide) next to a person goes with the person
         people |= rim & ~kept_px & dilate(people, 1)
         if cfg.bridge_px > 0:
@@ -930,12 +1022,12 @@ class HumanMasker:
         floating = contact < cfg.min_contact_px
         # remembered but floating or barely resting: sure once it has lain still a while (a toy at rest in
         # the basket), unsure while it moves (what a person kept by mistake would do)
-        moving = 2 * count(core & (still[box] < STILL_SURE_FRAMES)) >= size
+        moving = 2 * count(at(still) < STILL_SURE_FRAMES) >= size
         settled = remembered & ~moving  # an object at rest, however little of its support shows
         unsure = kept & (border | tall | was_person | ((barely | (remembered & floating)) & ~settled))
         unsure &= size >= 2 * cfg.min_component_px  # a few pixels are not worth a look
-        unsure = unsure[labels]
-        uncertain_out[box] = kept_px & dilate(unsure, 1) if unsure.any() else unsure
+        unsure_px = paint(unsure)
+        uncertain_out[box] = kept_px & dilate(unsure_px, 1) if unsure.any() else unsure_px
         self._remember_objects(objects_out, depth_mm, protected)
         return human
 

@@ -339,3 +339,80 @@ def test_close_gaps_fills_small_enclosed_holes_only() -> None:
     assert added[10:16, 10:16].all()
     assert not added[11:21, 31:41].any()
     assert not close_gaps(mask)[11:15, 11:15].any()  # without the option only seams close
+
+
+def _close_gaps_by_statistics(mask: np.ndarray, max_hole_px: int) -> np.ndarray:
+    """close_gaps as first written: every component of the closed mask's complement labelled with its
+    statistics, the small ones not touching the (padded) box border filled."""
+    import cv2
+
+    from stages.masks import bbox
+
+    out = np.zeros(mask.shape, bool)
+    box = bbox(mask, 2)
+    if box is None:
+        return out
+    m = np.ascontiguousarray(mask[box]).astype(np.uint8)
+    closed = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                              borderValue=0)
+    if max_hole_px <= 0:
+        out[box] = closed > m
+        return out
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(1 - closed, connectivity=4)
+    small = stats[:, cv2.CC_STAT_AREA] <= max_hole_px
+    small &= (stats[:, cv2.CC_STAT_LEFT] > 0) & (stats[:, cv2.CC_STAT_TOP] > 0)
+    small &= stats[:, cv2.CC_STAT_LEFT] + stats[:, cv2.CC_STAT_WIDTH] < m.shape[1]
+    small &= stats[:, cv2.CC_STAT_TOP] + stats[:, cv2.CC_STAT_HEIGHT] < m.shape[0]
+    small[0] = False
+    out[box] = (closed | small[labels].astype(np.uint8)) > m
+    return out
+
+
+def test_close_gaps_equals_labelling_every_component() -> None:
+    """The flood fill from the border and the holes' own labelling give what labelling every component
+    of the complement does: random masks, some touching the image border (the box is cut there)."""
+    rng = np.random.default_rng(5)
+    for k in range(40):
+        h, w = 50, 70
+        mask = rng.random((h, w)) < 0.25 + 0.6 * (k % 4) / 3
+        mask[: rng.integers(0, 10)] = False
+        if k % 3 == 0:
+            mask[:, : rng.integers(1, 12)] = True  # touches the image border
+        for hole_px in (0, 4, 64):
+            assert np.array_equal(close_gaps(mask, hole_px), _close_gaps_by_statistics(mask, hole_px))
+    assert not close_gaps(np.zeros((8, 8), bool), 64).any()
+
+
+def test_enclosed_marks_what_the_border_cannot_reach() -> None:
+    from stages.masks import enclosed
+
+    outside = np.ones((9, 9), np.uint8)
+    outside[2:7, 2:7] = 0  # a ring ...
+    outside[4, 4] = 1  # ... around one pixel
+    outside[0, 3] = 0  # a mark on the border: the pixels beside it are still reached
+    got = enclosed(outside)
+    expect = np.zeros((9, 9), bool)
+    expect[4, 4] = True
+    assert np.array_equal(got, expect)
+    diagonal = np.ones((5, 5), np.uint8)
+    diagonal[1, 2] = diagonal[2, 1] = diagonal[2, 3] = diagonal[3, 2] = 0
+    assert enclosed(diagonal)[2, 2]  # 4-connectivity: corners do not leak
+
+
+def test_surface_neighbours_equal_same_surface_neighbours() -> None:
+    """The neighbours found once answer as same_surface_neighbours does, region after region."""
+    from stages.masks import SurfaceNeighbours, same_surface_neighbours
+
+    rng = np.random.default_rng(6)
+    depth = rng.integers(900, 1100, (40, 60)).astype(np.uint16)
+    depth[rng.random((40, 60)) < 0.1] = 0
+    depth[:, 30:] += 200  # a depth edge
+    pixels = rng.random((40, 60)) < 0.3
+    pixels[0, :] = pixels[:, -1] = True  # the image border: neighbours outside are none
+    nb = SurfaceNeighbours(pixels, depth, 10.0, 0.02)
+    for _ in range(5):
+        region = rng.random((40, 60)) < 0.4
+        got = np.zeros((40, 60), bool)
+        got.ravel()[nb.idx[nb.touching(region)]] = True
+        assert np.array_equal(got, same_surface_neighbours(region, pixels, depth, 10.0, 0.02))
+    assert got.any()
