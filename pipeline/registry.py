@@ -26,6 +26,7 @@ from pipeline.resources import (
     link_kinematics,
     reference_scene,
     render_models,
+    urdf_path,
 )
 from schemas.digest import sha256_file
 
@@ -48,9 +49,7 @@ _VISUAL_CODE = ("stages.visual", "stages.masks", "stages.inpaint", "stages.overl
 def urdf_fingerprint(spec: str) -> dict[str, str]:
     """The URDF spec and the sha256 of the file it resolves to (a changed model changes the keys)."""
     try:
-        from kinematics.descriptions import resolve_urdf
-
-        return {"spec": spec, "sha256": sha256_file(resolve_urdf(spec))}
+        return {"spec": spec, "sha256": sha256_file(urdf_path(spec))}
     except Exception:  # noqa: BLE001 - unresolvable here: the stage itself will report it properly
         return {"spec": spec}
 

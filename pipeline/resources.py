@@ -34,15 +34,29 @@ _diffusion_cache: dict[tuple, Any] = {}
 """Loaded Stable Diffusion + ControlNet (one at a time: loading takes seconds and gigabytes)."""
 
 
+_urdf_paths: dict[str, Path] = {}
+
+
+def urdf_path(spec: str) -> Path:
+    """``kinematics.descriptions.resolve_urdf`` once per process and spec.
+
+    Resolving also parses the URDF and checks that every mesh exists; the run does that once at load
+    (``pipeline.run``), so the resources built for every episode need not parse it again.
+    """
+    if spec not in _urdf_paths:
+        from kinematics.descriptions import resolve_urdf
+
+        _urdf_paths[spec] = resolve_urdf(spec)
+    return _urdf_paths[spec]
+
+
 def arm_kinematics(ctx: RunContext) -> dict[str, ArmKinematics]:
     """One ``ArmKinematics`` per arm of the robot URDF (the chain is expensive to build)."""
     from kinematics.chain import ArmKinematics
-    from kinematics.descriptions import resolve_urdf
-
     cfg = ctx.config
     key = (cfg.robot_urdf, tuple((a, s.joints, s.tcp_link, s.tcp_offset_m) for a, s in cfg.arms.items()))
     if key not in _arm_cache:
-        urdf = resolve_urdf(cfg.robot_urdf)
+        urdf = urdf_path(cfg.robot_urdf)
         _arm_cache[key] = {arm: ArmKinematics(urdf, list(spec.joints), tcp_link=spec.tcp_link,
                                               tcp_offset_m=spec.tcp_offset_m)
                            for arm, spec in cfg.arms.items()}
@@ -56,9 +70,7 @@ def link_kinematics(urdf: str, joint_names: Mapping[str, Sequence[str]]) -> dict
     TCP is what the visual chain always built, so a URDF's error messages stay the same.)
     """
     from kinematics.chain import ArmKinematics
-    from kinematics.descriptions import resolve_urdf
-
-    path = resolve_urdf(urdf)
+    path = urdf_path(urdf)
     key = (str(path), tuple((a, tuple(j)) for a, j in joint_names.items()))
     if key not in _link_cache:
         _link_cache[key] = {arm: ArmKinematics(path, list(joints)) for arm, joints in joint_names.items()}
@@ -68,10 +80,8 @@ def link_kinematics(urdf: str, joint_names: Mapping[str, Sequence[str]]) -> dict
 def exo_kinematics(ctx: RunContext) -> dict[str, ArmKinematics] | None:
     """The exoskeleton's per-arm kinematics for its link poses, or None when its URDF is the robot's (the
     robot's link poses serve both)."""
-    from kinematics.descriptions import resolve_urdf
-
     cfg = ctx.config
-    if resolve_urdf(cfg.exoskeleton_urdf) == resolve_urdf(cfg.robot_urdf):
+    if urdf_path(cfg.exoskeleton_urdf) == urdf_path(cfg.robot_urdf):
         return None
     return link_kinematics(cfg.exoskeleton_urdf, {a: s.joints for a, s in cfg.arms.items()})
 
@@ -93,10 +103,9 @@ def reference_scene(ctx: RunContext) -> Any:
 def render_models(robot_urdf: str, exo_urdf: str, intrinsics: Any, arms: Sequence[str],
                   n_threads: int = 0) -> RenderModels:
     """The robot and exoskeleton renderers (geometry of every arm, part tables) for one camera, cached."""
-    from kinematics.descriptions import resolve_urdf
     from stages.visual.renders import build_render_models
 
-    robot_path, exo_path = resolve_urdf(robot_urdf), resolve_urdf(exo_urdf)
+    robot_path, exo_path = urdf_path(robot_urdf), urdf_path(exo_urdf)
     key = (str(robot_path), str(exo_path), int(intrinsics.width), int(intrinsics.height),
            np.asarray(intrinsics.K, dtype=float).tobytes(), np.asarray(intrinsics.D, dtype=float).tobytes(),
            tuple(arms), n_threads)
@@ -133,14 +142,13 @@ def episode_renders(
 ) -> EpisodeRenders:
     """An :class:`~stages.visual.EpisodeRenders` straight from joint angles (tools and tests that have no
     pose stage): cached renderers, link poses by forward kinematics here."""
-    from kinematics.descriptions import resolve_urdf
     from stages.visual import EpisodeRenders
 
     arms = list(joints_rad)
     names = {a: joint_names[a] for a in arms}
     models = render_models(robot_urdf, exo_urdf, intrinsics, arms, n_threads)
     robot_kin = link_kinematics(robot_urdf, names)
-    same = resolve_urdf(exo_urdf) == resolve_urdf(robot_urdf)
+    same = urdf_path(exo_urdf) == urdf_path(robot_urdf)
     exo_kin = robot_kin if same else link_kinematics(exo_urdf, names)
     robot_poses: dict[str, dict[str, np.ndarray]] = {}
     exo_poses: dict[str, dict[str, np.ndarray]] = {}
