@@ -40,7 +40,7 @@ import torch
 
 from calibrate.diffrender import MIN_COS_INCIDENCE, HardRender
 from calibrate.geometry import SurfaceSamples
-from calibrate.refine import CalibrationScene, PlayFrame, RefineResult, _level_obs, _LevelObs
+from calibrate.refine import CalibrationScene, PlayFrame, RefineResult, _level_obs, _LevelObs, link_poses_torch_fk
 from schemas.calibration import ArmCalibration, Calibration, CameraIntrinsics
 
 N_ARM_PARAMS = 13  # translation delta (3), rotation increment (3), encoder-zero deltas (7)
@@ -185,7 +185,7 @@ def _slot_poses_and_twists(scene: CalibrationScene, state: _State) -> tuple[np.n
         child_links, axes, upstream = scene._structure[arm]
         sign = np.asarray(state.initial.arms[arm].joint_sign, dtype=np.float64)
         q = scene.q0[arm].numpy() - sign * state.dz[arm]
-        poses = scene.kin[arm].link_poses(q, scene.width[arm].numpy())
+        poses = link_poses_torch_fk(scene.kin[arm], q, scene.width[arm].numpy())
         T_cb = state.T[arm]
         sl = slice(a * L, (a + 1) * L)
         T[:, sl] = np.einsum("ij,fljk->flik", T_cb, np.stack([poses[n] for n in scene.link_names], axis=1))

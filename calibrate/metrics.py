@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from calibrate.refine import CalibrationScene, PlayFrame
+from calibrate.refine import CalibrationScene, PlayFrame, link_poses_torch_fk
 from calibrate.zeros import wrap_pi
 from kinematics.mapping import rotation_angle_rad
 from schemas.calibration import Calibration, CameraIntrinsics
@@ -48,7 +48,7 @@ def slot_poses(scene: CalibrationScene, reference: Calibration, calibration: Cal
         cal, ref = calibration.arms[arm], reference.arms[arm]
         dz = wrap_pi(np.asarray(cal.encoder_zero_rad) - np.asarray(ref.encoder_zero_rad))
         q = scene.q0[arm].numpy() - np.asarray(ref.joint_sign, dtype=np.float64) * dz
-        poses = scene.kin[arm].link_poses(q, scene.width[arm].numpy())
+        poses = link_poses_torch_fk(scene.kin[arm], q, scene.width[arm].numpy())
         stacked = np.stack([poses[n] for n in scene.link_names], axis=1)
         per_arm.append(np.einsum("ij,fljk->flik", cal.T_camera_base, stacked))
     return np.concatenate(per_arm, axis=1)

@@ -63,6 +63,21 @@ log = logging.getLogger(__name__)
 DTYPE = torch.float64
 
 
+
+def link_poses_torch_fk(kin: ArmKinematics, q_rad: np.ndarray, gripper_width_m: np.ndarray | None = None
+                        ) -> dict[str, np.ndarray]:
+    """``kin.link_poses`` computed by the differentiable (pytorch-kinematics) chain, as float64 arrays.
+
+    Calibration's residuals, Jacobians and metrics use the same chain as its gradients (Adam), and the
+    synthetic sessions it is tested on were rendered with it: the numpy FK the pipeline uses agrees to
+    ~1e-16, but the 6-frame, low-resolution fits sit at the pixel floor of the targets, where such a
+    difference flips ray hits at silhouette edges and moves the result by a few hundredths of a degree.
+    """
+    with torch.no_grad():
+        width = None if gripper_width_m is None else torch.from_numpy(np.array(gripper_width_m, np.float64))
+        poses = kin.link_poses_torch(torch.from_numpy(np.array(q_rad, dtype=np.float64)), width)
+    return {name: T.numpy() for name, T in poses.items()}
+
 @dataclass
 class PlayFrame:
     """One sample of the play recording: observation plus joints under the *initial* calibration."""

@@ -37,6 +37,7 @@ from calibrate.board import board_texture, render_board_view
 from calibrate.config import BoardSpec
 from calibrate.diffrender import ExoRaycaster
 from calibrate.geometry import sample_surfaces
+from calibrate.refine import link_poses_torch_fk
 from calibrate.session import write_mask
 from kinematics.chain import ArmKinematics
 from kinematics.descriptions import resolve_urdf
@@ -101,7 +102,7 @@ def _play_keys(kin: ArmKinematics, T_world_base: np.ndarray, n_keys: int, rng: n
     lo, hi = kin.joint_lower_rad + 0.1, kin.joint_upper_rad - 0.1
     while len(keys) < n_keys:
         q = np.clip(SEED_Q_RAD + rng.uniform(-1.0, 1.0, 7) * PLAY_AMPLITUDE_RAD, lo, hi)
-        poses = kin.link_poses(q[None])
+        poses = link_poses_torch_fk(kin, q[None])
         z = np.array([(T_world_base @ T[0])[2, 3] for name, T in poses.items() if name != "base_link"])
         if z.min() > 0.06:
             keys.append(q)
@@ -167,7 +168,8 @@ def write_calibration_session(dataset_dir: str | Path, seed: int | None = None, 
     # -- board frames: exoskeleton in the jig, nobody around, the board in front ----------------
     spec = BoardSpec(**BOARD)
     texture = board_texture(spec, px_per_m=2000.0)
-    jig_poses = {arm: {n: T[0] for n, T in kin.link_poses(jig_q[arm][None], np.zeros(1)).items()} for arm in arms}
+    jig_poses = {arm: {n: T[0] for n, T in link_poses_torch_fk(kin, jig_q[arm][None], np.zeros(1)).items()}
+                 for arm in arms}
     clean = gen.renderer.render_recorded(objects_at_rest, jig_poses, no_humans)
     T_camera_marker = scene.T_camera_world @ T_world_marker
     gray, cover = render_board_view(spec, intr.K, T_camera_marker, (intr.width, intr.height), texture=texture)
@@ -244,7 +246,7 @@ def write_calibration_session(dataset_dir: str | Path, seed: int | None = None, 
             lp, hp, slot_T = {}, {}, []
             for arm in arms:
                 q, width = tracks[arm](t), widths[arm](t)[:, 0]
-                poses = kin.link_poses(q, width)
+                poses = link_poses_torch_fk(kin, q, width)
                 lp[arm] = {name: T[0] for name, T in poses.items()}
                 hp[arm] = {name: T[0] for name, T in human.human_arm_poses(
                     arm, (scene.T_world_base[arm] @ poses["link7"][0])[None]).items()}
