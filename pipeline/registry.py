@@ -23,7 +23,6 @@ from pipeline.resources import (
     arm_kinematics,
     controlnet_models,
     exo_kinematics,
-    link_kinematics,
     reference_scene,
     render_models,
     urdf_path,
@@ -161,8 +160,9 @@ def adapt_ingested(ctx: RunContext, ingested: Any, visual: Any = None, reference
     # The renderers' link poses, from the joints the pose stage read. Computed here rather than read from
     # the pose stage's output: the visual stage's DAG inputs stay (ingest, filter), so the pose entries and
     # the filter are shared by --visual passthrough and adapt, and a new exoskeleton URDF re-runs visual only.
-    pose = encoder_to_pose(ingested, cfg, ctx.calibration, arm_kinematics(ctx),
-                           link_arms=link_kinematics(cfg.robot_urdf, {a: cfg.arms[a].joints for a in arms}),
+    # (the pose stage's own chains serve for the robot's links: link poses do not depend on the TCP)
+    robot_kin = arm_kinematics(ctx)
+    pose = encoder_to_pose(ingested, cfg, ctx.calibration, robot_kin, link_arms=robot_kin,
                            exo_arms=exo_kinematics(ctx))
     # loaded only where the chain would reach the refiner (an empty episode never does)
     diffusion = controlnet_models(vcfg.controlnet) if vcfg.refine == "controlnet" and ingested.n_frames else None
