@@ -51,22 +51,6 @@ MIN_COS_INCIDENCE = 0.15
 tangent-plane depth derivative blows up like 1 / cos."""
 
 
-def scaled_intrinsics(intrinsics: CameraIntrinsics, scale: float) -> CameraIntrinsics:
-    """Intrinsics of the same camera with the image resized by ``scale`` (pixel centres kept consistent).
-
-    A pixel centre u at full resolution is at ``scale * (u + 0.5) - 0.5`` in the resized image.
-    """
-    if scale == 1.0:
-        return intrinsics
-    K = np.asarray(intrinsics.K, dtype=np.float64).copy()
-    K[0, 0] *= scale
-    K[1, 1] *= scale
-    K[0, 2] = scale * (K[0, 2] + 0.5) - 0.5
-    K[1, 2] = scale * (K[1, 2] + 0.5) - 0.5
-    width, height = round(intrinsics.width * scale), round(intrinsics.height * scale)
-    return CameraIntrinsics(width=width, height=height, K=K, D=np.asarray(intrinsics.D, dtype=np.float64))
-
-
 def pixel_rays(intrinsics: CameraIntrinsics) -> np.ndarray:
     """(H*W, 3) float64 camera-frame ray directions with z = 1 through each pixel centre (distortion undone)."""
     W, H = intrinsics.width, intrinsics.height

@@ -50,7 +50,6 @@ from calibrate.diffrender import (
     HardRender,
     pixel_rays,
     project_torch,
-    scaled_intrinsics,
     soft_silhouette,
     tangent_plane_depth,
 )
@@ -218,7 +217,7 @@ def _downsample_depth(depth: np.ndarray, k: int, max_spread_m: float = 0.02) -> 
 
 
 def _level_obs(frames: list[PlayFrame], intrinsics: CameraIntrinsics, scale: float, erode_px: int) -> _LevelObs:
-    intr = scaled_intrinsics(intrinsics, scale)
+    intr = intrinsics.scaled(scale)
     k = round(1.0 / scale)
     if abs(k * scale - 1.0) > 1e-9:
         raise ValueError(f"pyramid scale must be 1/integer, got {scale}")

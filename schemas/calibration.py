@@ -51,6 +51,22 @@ class CameraIntrinsics:
     def to_dict(self) -> dict[str, Any]:
         return {"width": self.width, "height": self.height, "K": self.K.tolist(), "D": self.D.tolist()}
 
+    def scaled(self, scale: float) -> CameraIntrinsics:
+        """The same camera with the image resized by ``scale`` (pixel centres kept consistent).
+
+        A pixel centre u at full resolution is at ``scale * (u + 0.5) - 0.5`` in the resized image;
+        distortion is a function of normalised coordinates, so ``D`` is unchanged.
+        """
+        if scale == 1.0:
+            return self
+        K = np.asarray(self.K, dtype=np.float64).copy()
+        K[0, 0] *= scale
+        K[1, 1] *= scale
+        K[0, 2] = scale * (K[0, 2] + 0.5) - 0.5
+        K[1, 2] = scale * (K[1, 2] + 0.5) - 0.5
+        return CameraIntrinsics(width=round(self.width * scale), height=round(self.height * scale), K=K,
+                                D=np.asarray(self.D, dtype=np.float64).copy())
+
 
 @dataclass(frozen=True)
 class GripperMapping:
