@@ -13,6 +13,15 @@ writer is dead (a killed run), and nothing else.
 An array that was itself loaded from the store and is saved unchanged (an identity stage) is
 hard-linked rather than copied.
 
+Frames on disk, not in RAM (issue 12: memory flat in episode length): a stage's big arrays come from
+:class:`FrameFiles` (``StageCache.frames()``), memory maps of ``.npy`` files in ``<root>/.frames/``
+(same filesystem as the entries). Saving such an array *adopts* its file: it is renamed into the
+entry, never copied. Every memory map this module creates or loads is registered with a per-process
+:class:`ResidentPages` thread that drops its resident pages (``madvise(MADV_DONTNEED)``) a few times a
+second: the data stays in the file and the page cache, so reading or writing an episode of any length
+keeps a process's resident memory (what ``VmHWM`` counts, file pages included) about constant. A large
+array that cannot be adopted is written in chunks, not through one in-memory copy.
+
 Size and eviction: :meth:`StageCache.size_bytes` is what the store holds on disk (a hard-linked array
 counted once). A run *claims* the entries it will use (:meth:`StageCache.claim`: their folders' mtimes
 become "now", which is what least-recently-used means here) and, at its end, :meth:`StageCache.finish_run`
@@ -33,6 +42,7 @@ import hashlib
 import importlib
 import json
 import math
+import mmap
 import os
 import re
 import shutil
@@ -54,6 +64,12 @@ VALUE_FILE = "value.json"
 SUMMARY_FILE = "summary.json"
 HASHES_FILE = "file_hashes.json"
 RUNS_DIR = ".runs"
+FRAMES_DIR = ".frames"
+"""Frame files being written by stages (:class:`FrameFiles`), adopted into entries when saved."""
+RELEASE_INTERVAL_S = 0.2
+"""How often :class:`ResidentPages` drops the resident pages of this process's memory maps."""
+CHUNK_BYTES = 64 * 2**20
+"""An array larger than this that cannot be adopted or linked is written in chunks of about this size."""
 """Markers of the runs using the store now (``temp_name("claim", "run")``: they name their process)."""
 STALE_CLAIM_S = 7 * 24 * 3600
 """A run marker older than this is ignored (its run, on another host, must have died without removing it)."""
@@ -164,6 +180,122 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"cannot fingerprint {type(obj).__name__}")
 
 
+# ── frames on disk: memory maps whose pages do not stay resident ────
+
+def _root_mmap(arr: np.ndarray) -> mmap.mmap | None:
+    """The ``mmap`` under a memory-mapped array or a view of one (None for an array in RAM)."""
+    base: Any = arr
+    while isinstance(base, np.ndarray):
+        base = base.base
+    return base if isinstance(base, mmap.mmap) else None
+
+
+def _copy_on_write(arr: np.ndarray) -> bool:
+    """Whether any memory map in ``arr``'s base chain is private (mode ``c``): a plain view of one has no
+    ``mode`` of its own, so the whole chain is asked."""
+    base: Any = arr
+    while isinstance(base, np.ndarray):
+        if isinstance(base, np.memmap) and base.mode == "c":
+            return True
+        base = base.base
+    return False
+
+
+def release_pages(arr: np.ndarray) -> None:
+    """Drop the resident pages of the file mapping under ``arr`` (no-op for an array in RAM).
+
+    Only for shared mappings (numpy's modes ``r``, ``r+``, ``w+``: never ``c``, whose private pages this
+    would discard): their contents live on in the file and the page cache, and the next access maps them
+    again. The whole mapping is released, so a part being written is mapped again on its next write.
+    """
+    mm = _root_mmap(arr)
+    if mm is None or _copy_on_write(arr):
+        return
+    with contextlib.suppress(ValueError, OSError):  # closed meanwhile (its array is gone)
+        mm.madvise(mmap.MADV_DONTNEED)
+
+
+class ResidentPages:
+    """Per process: the memory maps of stage arrays, whose resident pages a daemon thread drops every
+    ``interval_s`` (:func:`release_pages`), so code that reads or writes them frame by frame (the
+    visual chain, the writer, the QA video) never holds a whole episode resident. Weak references
+    only: an array that goes is forgotten. Started on the first :meth:`watch`."""
+
+    def __init__(self, interval_s: float = RELEASE_INTERVAL_S) -> None:
+        self.interval_s = interval_s
+        self._arrays: dict[int, weakref.ref] = {}
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._pid = os.getpid()
+
+    def watch(self, arr: np.ndarray) -> None:
+        if _root_mmap(arr) is None:
+            return
+        with self._lock:
+            if self._pid != os.getpid():  # a forked child: the parent's thread is not here
+                self._arrays, self._thread, self._pid = {}, None, os.getpid()
+            self._arrays = {k: r for k, r in self._arrays.items() if r() is not None}
+            self._arrays[id(arr)] = weakref.ref(arr)
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="resident-pages", daemon=True)
+                self._thread.start()
+
+    def release_all(self) -> int:
+        """Release every watched array now; returns how many are alive."""
+        with self._lock:
+            refs = list(self._arrays.values())
+        alive = 0
+        for ref in refs:
+            arr = ref()
+            if arr is not None:
+                release_pages(arr)
+                alive += 1
+            del arr
+        return alive
+
+    def _run(self) -> None:
+        while True:
+            time.sleep(self.interval_s)
+            self.release_all()
+
+
+RESIDENT = ResidentPages()
+"""This process's :class:`ResidentPages`."""
+
+
+class FrameFiles:
+    """A :class:`~schemas.episode.FrameAllocator` whose arrays are memory maps of ``.npy`` files in ``folder``
+    (a stage cache's ``.frames/``; :meth:`StageCache.frames`).
+
+    A file is named like a temporary of this process (:func:`temp_name`, so ``sweep_stale`` removes those
+    of killed runs) and removed when its array goes unless the cache adopted it first. Picklable (the
+    folder travels); arrays of zero bytes are plain (numpy cannot map an empty file).
+    """
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder).absolute()
+
+    def __call__(self, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+        shape = tuple(int(n) for n in shape)
+        dt = np.dtype(dtype)
+        if math.prod(shape) * dt.itemsize == 0:
+            return np.zeros(shape, dt)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        path = self.folder / temp_name("frames")
+        arr = np.lib.format.open_memmap(path, mode="w+", dtype=dt, shape=shape)  # zero-filled (sparse) file
+        weakref.finalize(arr, _unlink_quietly, path)  # never adopted (dropped, or the stage failed): gone
+        RESIDENT.watch(arr)
+        return arr
+
+    def release(self, arr: np.ndarray) -> None:
+        release_pages(arr)
+
+    def __repr__(self) -> str:
+        return f"FrameFiles({str(self.folder)!r})"
+
+
+
+
 class StageCache:
     """Content-addressed store of stage outputs (see the module docstring)."""
 
@@ -198,6 +330,15 @@ class StageCache:
     def has(self, stage: str, key: str) -> bool:
         return (self.entry_dir(stage, key) / VALUE_FILE).is_file()
 
+    @property
+    def frames_dir(self) -> Path:
+        """Where stages' frame files are written (inside the root: same filesystem, so adopting is a rename)."""
+        return (self.root / FRAMES_DIR).absolute()
+
+    def frames(self) -> FrameFiles:
+        """The allocator whose arrays this store adopts without a copy when they are saved."""
+        return FrameFiles(self.frames_dir)
+
     # ── saving ───────────────────────────────────────────────────────
     def save(self, stage: str, key: str, value: Any, summary: dict[str, Any] | None = None,
              replace: bool = True) -> Path:
@@ -210,9 +351,10 @@ class StageCache:
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = final.parent / temp_name(key)
         tmp.mkdir()
+        adopted: dict[int, tuple[np.ndarray, str]] = {}  # frame files moved into the entry, by array id
         try:
             counter = [0]
-            tree = self._encode(value, tmp, counter)
+            tree = self._encode(value, tmp, counter, adopted)
             (tmp / SUMMARY_FILE).write_text(json.dumps(summary or {}, default=_json_default))
             (tmp / VALUE_FILE).write_text(json.dumps(tree))  # last: the entry is complete once it exists
             hold_for_tests(stage)
@@ -220,6 +362,9 @@ class StageCache:
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
+        with self._lock:  # saved again unchanged (by an identity stage in this process): linked, not copied
+            for arr, name in adopted.values():
+                self._loaded[id(arr)] = (weakref.ref(arr), final / name)
         return final
 
     def _publish(self, tmp: Path, final: Path, replace: bool) -> None:
@@ -251,6 +396,7 @@ class StageCache:
         candidates = [p for p in self.root.glob(".*") if p.name.startswith(f".{HASHES_FILE}.")]
         with contextlib.suppress(OSError):
             candidates += list(self.root.glob("*/*/.*"))
+            candidates += list((self.root / FRAMES_DIR).glob(".*"))  # frame files of killed stages
             candidates += list((self.root / RUNS_DIR).glob(".*"))  # run markers (see claim)
         for path in candidates:
             if owner_dead(path):
@@ -262,10 +408,15 @@ class StageCache:
                 removed.append(path)
         return removed
 
-    def _encode(self, obj: Any, folder: Path, counter: list[int]) -> Any:
+    def _encode(self, obj: Any, folder: Path, counter: list[int],
+                adopted: dict[int, tuple[np.ndarray, str]] | None = None) -> Any:
+        adopted = {} if adopted is None else adopted
         if isinstance(obj, np.ndarray):
             name = f"a{counter[0]:03d}.npy"
             counter[0] += 1
+            if id(obj) in adopted:  # the same frame file twice in one value: one file, two names
+                os.link(folder / adopted[id(obj)][1], folder / name)
+                return {_TAG: "npy", "file": name}
             src = self._source_file(obj)
             if src is not None:
                 try:
@@ -273,27 +424,38 @@ class StageCache:
                     return {_TAG: "npy", "file": name}
                 except OSError:
                     pass  # another filesystem, or links not allowed: copy below
-            np.save(folder / name, np.ascontiguousarray(obj), allow_pickle=False)
+            frames = self._frame_file(obj)
+            if frames is not None:
+                try:
+                    # msync first: on a shared filesystem a worker on another host reads the file, not
+                    # this host's page cache, so its bytes must be on the server before the entry exists
+                    obj.flush()
+                    os.replace(frames, folder / name)  # adopt: the stage wrote it where it lies
+                    adopted[id(obj)] = (obj, name)
+                    return {_TAG: "npy", "file": name}
+                except OSError:
+                    pass  # cannot rename it here (not expected: same filesystem): copy below
+            _write_array(folder / name, obj)
             return {_TAG: "npy", "file": name}
         if isinstance(obj, np.generic):
             return obj.item()
         if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
             cls = type(obj)
-            fields = {f.name: self._encode(getattr(obj, f.name), folder, counter)
+            fields = {f.name: self._encode(getattr(obj, f.name), folder, counter, adopted)
                       for f in dataclasses.fields(obj) if f.init}
             return {_TAG: "dataclass", "type": f"{cls.__module__}:{cls.__qualname__}", "fields": fields}
         if isinstance(obj, Path):
             return {_TAG: "path", "value": str(obj)}
         if isinstance(obj, tuple):
-            return {_TAG: "tuple", "items": [self._encode(v, folder, counter) for v in obj]}
+            return {_TAG: "tuple", "items": [self._encode(v, folder, counter, adopted) for v in obj]}
         if isinstance(obj, list):
-            return [self._encode(v, folder, counter) for v in obj]
+            return [self._encode(v, folder, counter, adopted) for v in obj]
         if isinstance(obj, dict):
             if not all(isinstance(k, str) for k in obj):
                 raise TypeError("only dicts with string keys can be cached")
             if _TAG in obj:
                 raise TypeError(f"dict key {_TAG!r} is reserved")
-            return {k: self._encode(v, folder, counter) for k, v in obj.items()}
+            return {k: self._encode(v, folder, counter, adopted) for k, v in obj.items()}
         if obj is None or isinstance(obj, (bool, int, float, str)):
             return obj
         raise TypeError(f"cannot cache a {type(obj).__name__}")
@@ -306,6 +468,32 @@ class StageCache:
             return None
         ref, path = hit
         return path if ref() is arr and path.is_file() else None
+
+    def _frame_file(self, arr: np.ndarray) -> Path | None:
+        """The file in :attr:`frames_dir` that ``arr`` maps whole (a :class:`FrameFiles` array), else None.
+
+        Only the array that maps the file itself, not a view of part of it, and only a file whose
+        header says exactly this array (so renaming it stores exactly ``arr``).
+        """
+        if not (isinstance(arr, np.memmap) and isinstance(arr.base, mmap.mmap) and arr.filename):
+            return None
+        path = Path(arr.filename)
+        if path.parent != self.frames_dir or arr.mode not in ("r+", "w+") or not arr.flags.c_contiguous:
+            return None
+        try:
+            with open(path, "rb") as f:
+                version = np.lib.format.read_magic(f)
+                read = {(1, 0): np.lib.format.read_array_header_1_0,
+                        (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+                if read is None:
+                    return None
+                shape, fortran, dtype = read(f)
+                offset = f.tell()
+        except (OSError, ValueError):
+            return None
+        if tuple(shape) != arr.shape or fortran or dtype != arr.dtype or offset != arr.offset:
+            return None
+        return path
 
     # ── size and eviction ────────────────────────────────────────────
     def entries(self) -> list[Path]:
@@ -491,6 +679,7 @@ class StageCache:
             with self._lock:
                 self._loaded = {k: v for k, v in self._loaded.items() if v[0]() is not None}
                 self._loaded[id(arr)] = (weakref.ref(arr), path)
+            RESIDENT.watch(arr)  # read frame by frame by the next stage: its pages need not stay
         return arr
 
     # ── input file hashes (memoised on size + mtime, like git's index) ─────
@@ -518,6 +707,26 @@ class StageCache:
                     tmp.unlink()
                 raise
         return sha
+
+
+def _write_array(path: Path, arr: np.ndarray) -> None:
+    """``arr`` as ``.npy`` at ``path``: small ones with ``np.save``; large ones chunk by chunk along the
+    first axis through a memory map whose pages are released after each chunk (a memory-mapped
+    ``arr`` that is not contiguous would otherwise be copied into RAM whole, and one that is would
+    stay resident as it is read)."""
+    if arr.nbytes <= CHUNK_BYTES or arr.ndim == 0 or arr.shape[0] < 2:
+        np.save(path, np.ascontiguousarray(arr), allow_pickle=False)
+        return
+    out = np.lib.format.open_memmap(path, mode="w+", dtype=arr.dtype, shape=arr.shape)
+    try:
+        step = max(1, CHUNK_BYTES // max(1, arr[0].nbytes))
+        for i in range(0, arr.shape[0], step):
+            out[i:i + step] = arr[i:i + step]
+            release_pages(out)
+            release_pages(arr)
+        out.flush()
+    finally:
+        del out
 
 
 def _unlink_quietly(path: Path) -> None:

@@ -148,6 +148,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where to write the results (default: outputs/bench.json)")
     b.add_argument("--visual", choices=("passthrough", "adapt"), default="adapt")
     b.add_argument("--salvage", action="store_true")
+    b.add_argument("--no-scaling", action="store_true",
+                   help="skip the 1- vs 2-worker run (scaling: one more full run)")
+    b.add_argument("--long-episode", nargs=2, type=Path, default=None, metavar=("SHORT", "LONG"),
+                   help="also the worker peak RSS of a long episode over a 30-s one: two one-episode folders "
+                        "from `python -m tools.sample --long-minutes 0.5 / 10` (long_episode_rss_ratio)")
     return parser
 
 
@@ -183,7 +188,8 @@ def _bench(args: argparse.Namespace) -> int:
     from pipeline.bench import bench
 
     result = bench(args.dataset, workers=args.workers, json_path=args.json, visual=args.visual,
-                   salvage=args.salvage)
+                   salvage=args.salvage, scaling=False if args.no_scaling else None,
+                   long_episode=tuple(args.long_episode) if args.long_episode else None)
     print(result.text(), file=sys.stderr)
     return 0
 

@@ -4,6 +4,11 @@
 graph; the tools that need one episode's intermediate results (the fidelity benchmark, the ControlNet's
 training pairs) call the same :class:`~pipeline.dag.StageSpec` functions here, in dependency order, so there
 is one way to get from a recording to an ingested, posed, filtered or adapted episode.
+
+Frames stay in RAM here (no ``frames_dir`` in the context's options, see
+:func:`pipeline.registry.frame_allocator`): the caller gets plain arrays and no files to clean up. Pass
+``options={"frames_dir": DIR}`` to :func:`episode_context` to have them written to files in DIR instead
+(memory maps; a file goes when its array does).
 """
 
 from __future__ import annotations

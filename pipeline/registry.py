@@ -122,11 +122,31 @@ def scan_fingerprint(ctx: RunContext) -> dict[str, Any]:
     return {"salvage": ctx.salvage}
 
 
+FRAMES_DIR_OPTION = "frames_dir"
+"""``RunContext.options`` key: the stage cache's frame folder (``StageCache.frames_dir``; set by ``pipeline.run``).
+Without it (``pipeline.episode``, library callers) stages keep their frames in RAM."""
+
+
+def frame_allocator(ctx: RunContext) -> Any:
+    """The run's :class:`~pipeline.cache.FrameFiles` (frames written to files its cache adopts), or None (RAM).
+
+    Why RAM without a cache, not a temporary folder: the caller gets plain arrays and no files to clean
+    up; the callers without one (tools, tests) convert episodes of seconds.
+    """
+    folder = ctx.options.get(FRAMES_DIR_OPTION)
+    if not folder:
+        return None
+    from pipeline.cache import FrameFiles
+
+    return FrameFiles(folder)
+
+
 def ingest_stage(ctx: RunContext, source: EpisodeSource) -> Any:
     from stages.ingest import ingest_episode
 
     lower = {arm: kin.joint_lower_rad for arm, kin in arm_kinematics(ctx).items()}
-    return ingest_episode(source.span, ctx.config, ctx.calibration, lower, salvage=ctx.salvage)
+    return ingest_episode(source.span, ctx.config, ctx.calibration, lower, salvage=ctx.salvage,
+                          allocate=frame_allocator(ctx))
 
 
 def pose_stage(ctx: RunContext, source: EpisodeSource, ingested: Any) -> Any:
@@ -141,14 +161,26 @@ def passthrough_stage(ctx: RunContext, source: EpisodeSource, ingested: Any) -> 
     return passthrough(ingested)
 
 
+def visual_outputs(allocate: Any, n: int, h: int, w: int) -> Any:
+    """A ``VisualEpisode`` of zero-filled output arrays from ``allocate`` (a frame allocator), the ones
+    ``stages.visual.adapt_visual`` would otherwise make with ``np.zeros`` in RAM: the chain writes its
+    frames straight into them (memory maps of files the cache adopts)."""
+    from schemas.episode import VisualEpisode
+
+    return VisualEpisode(rgb=allocate((n, h, w, 3), np.uint8), depth_mm=allocate((n, h, w), np.uint16),
+                         human_mask=allocate((n, h, w), bool), robot_mask=allocate((n, h, w), bool),
+                         uncertain_mask=allocate((n, h, w), bool))
+
+
 def adapt_ingested(ctx: RunContext, ingested: Any, visual: Any = None, reference: Any = None,
-                   frame_keep: np.ndarray | None = None, profile: Any = None, on_frame: Any = None) -> Any:
+                   frame_keep: np.ndarray | None = None, profile: Any = None, on_frame: Any = None,
+                   allocate: Any = None) -> Any:
     """The visual chain (``stages.visual.visual_episode``) on one ingested episode, with this process's
     resources: cached renderers, the link poses of the episode's joints, loaded diffusion models.
 
     ``visual``: a ``VisualConfig`` (None = defaults); ``reference``: the empty-workspace reference
     (:func:`pipeline.resources.reference_scene`); ``frame_keep`` / ``profile`` / ``on_frame``: as
-    ``visual_episode``'s.
+    ``visual_episode``'s; ``allocate``: a frame allocator for the output arrays (None: RAM).
     """
     from stages.encoder_to_pose import encoder_to_pose
     from stages.visual import VisualConfig, visual_episode
@@ -166,7 +198,8 @@ def adapt_ingested(ctx: RunContext, ingested: Any, visual: Any = None, reference
                            exo_arms=exo_kinematics(ctx))
     # loaded only where the chain would reach the refiner (an empty episode never does)
     diffusion = controlnet_models(vcfg.controlnet) if vcfg.refine == "controlnet" and ingested.n_frames else None
-    return visual_episode(ingested, pose, ctx.calibration, models, reference=reference, visual=vcfg,
+    out = None if allocate is None else visual_outputs(allocate, *ingested.rgb.shape[:3])
+    return visual_episode(ingested, pose, ctx.calibration, models, reference=reference, visual=vcfg, out=out,
                           profile=profile, on_frame=on_frame, frame_keep=frame_keep, diffusion=diffusion)
 
 
@@ -180,7 +213,7 @@ def adapt_visual_stage(ctx: RunContext, source: EpisodeSource, ingested: Any, ve
                              human_mask=np.zeros((0, h, w), bool), robot_mask=np.zeros((0, h, w), bool))
     reference = reference_scene(ctx)
     return adapt_ingested(ctx, ingested, VisualConfig.from_dict(ctx.options.get("visual_config")), reference,
-                          frame_keep=verdict.frame_keep)
+                          frame_keep=verdict.frame_keep, allocate=frame_allocator(ctx))
 
 
 def filter_stage(ctx: RunContext, source: EpisodeSource, ingested: Any, pose: Any) -> Any:

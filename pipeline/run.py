@@ -52,6 +52,7 @@ from pipeline.dag import (
 )
 from pipeline.executor import Executor, PathCheck, make_executor, peak_rss_mb
 from pipeline.progress import WRITE, ProgressDisplay
+from pipeline.registry import FRAMES_DIR_OPTION
 from pipeline.report import RunReport
 from pipeline.shards import (
     EpisodeOutcome,
@@ -649,7 +650,10 @@ def _adapt_locked(dataset: Path, out: Path, opts: AdaptOptions, spec: PipelineSp
                          options={"visual": opts.visual,
                                   "visual_config": visual_options,
                                   "reference_sha256": hashes.get(paths.reference_mcap) if paths.reference_mcap
-                                  else None})
+                                  else None,
+                                  # stages write their frames into files the cache adopts (memory flat in
+                                  # episode length; with --no-cache too: that cache is the staging one)
+                                  FRAMES_DIR_OPTION: str(cache.frames_dir)})
         report = RunReport(output=str(out), repo_id=repo_id, cache_dir=str(cache_dir) if opts.use_cache else None)
         own = executor is None
         ex = executor if executor is not None else make_executor(opts.workers, opts.scheduler)

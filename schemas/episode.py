@@ -8,11 +8,24 @@ so stages must treat inputs as read-only and return new arrays.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from schemas.calibration import CameraIntrinsics
+
+
+class FrameAllocator(Protocol):
+    """Where a stage puts its big frame arrays: ``allocate(shape, dtype)`` returns a zero-filled, writable
+    array (the pipeline's are memory maps of ``.npy`` files its stage cache adopts without a copy), and
+    ``release(arr)`` says the part written so far is done, so its pages need not stay resident.
+
+    Stages take one as an optional argument; None means plain arrays in RAM (library callers).
+    """
+
+    def __call__(self, shape: tuple[int, ...], dtype: Any) -> np.ndarray: ...
+
+    def release(self, arr: np.ndarray) -> None: ...
 
 
 @dataclass

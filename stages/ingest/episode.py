@@ -4,6 +4,7 @@ and drop counting (``assemble``); ``ingest_episode`` is the entry point."""
 from __future__ import annotations
 
 import logging
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -14,7 +15,7 @@ from recording.decode import MessageDecoder, Where, decode_camera_info, decode_j
 from recording.reader import McapRecording
 from schemas.calibration import Calibration, CameraIntrinsics
 from schemas.config import DatasetConfig
-from schemas.episode import IngestedEpisode
+from schemas.episode import FrameAllocator, IngestedEpisode
 from schemas.errors import InputError
 from schemas.recording import (
     N_ARM_JOINTS,
@@ -56,8 +57,10 @@ class _Collected:
     depth_ns: list[int] = field(default_factory=list)
     depth: FrameStore = field(default_factory=lambda: FrameStore(np.uint16))
     depth_index: list[int] = field(default_factory=list)
-    joint_ns: list[int] = field(default_factory=list)
-    joint_raw: list[np.ndarray] = field(default_factory=list)  # (n_arms * 8,) per reading
+    # Flat machine arrays, not lists of objects: a 10-minute episode has 60 000 readings, and a list of
+    # small arrays would cost ~30 times their bytes (memory flat in episode length, issue 12).
+    joint_ns: array = field(default_factory=lambda: array("q"))
+    joint_raw: array = field(default_factory=lambda: array("d"))  # n_arms * 8 values per reading
     frames_in: int = 0
     duplicate_color: int = 0
     duplicates: dict[str, int] = field(default_factory=dict)
@@ -72,9 +75,11 @@ class _EpisodeIngest:
     """One episode's ingest over an opened recording (see ``ingest_episode``)."""
 
     def __init__(self, rec: McapRecording, span: EpisodeSpan, config: DatasetConfig, calibration: Calibration,
-                 joint_lower_rad: dict[str, np.ndarray], salvage: bool) -> None:
+                 joint_lower_rad: dict[str, np.ndarray], salvage: bool, allocate: FrameAllocator | None = None,
+                 ) -> None:
         self.rec, self.span, self.config, self.calibration = rec, span, config, calibration
         self.salvage = salvage
+        self.allocate = allocate
         self.arms = config.arm_names
         self.lower = {a: np.asarray(joint_lower_rad[a], dtype=np.float64) for a in self.arms}
         self.required = [name for a in self.arms for name in encoder_joint_names(a)]
@@ -91,7 +96,7 @@ class _EpisodeIngest:
 
     def collect(self, window: tuple[int, int] | None) -> _Collected:
         rec = self.rec
-        c = _Collected()
+        c = _Collected(rgb=FrameStore(np.uint8, self.allocate), depth=FrameStore(np.uint16, self.allocate))
         color_topic = self.color_topic
         clocks = {t: Clock(rec.path, t) for t in (color_topic, TOPIC_DEPTH, TOPIC_JOINTS)}
         start, end = window if window is not None else (None, None)
@@ -136,7 +141,7 @@ class _EpisodeIngest:
                 c.nan_readings[arm] = c.nan_readings.get(arm, 0) + 1
             return
         c.joint_ns.append(t)
-        c.joint_raw.append(values)
+        c.joint_raw.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
 
     # --- assembling -------------------------------------------------------------------------------
 
@@ -213,7 +218,7 @@ class _EpisodeIngest:
         joint_ns = np.asarray(c.joint_ns, dtype=np.int64)
         n_read = joint_ns.shape[0]
         raw = np.asarray(c.joint_raw, dtype=np.float64).reshape(n_read, 8 * len(self.arms))
-        c.joint_raw = []
+        c.joint_raw = array("d")
         br = bracket_frames(joint_ns, color_ns, self.gap_ns)
         if damage is not None and c.last_joint_ns is not None:
             truncated |= ~br.bracketed & (br.lo >= 0) & ~br.has_hi & (color_ns > c.last_joint_ns)
@@ -283,6 +288,7 @@ def ingest_episode(
     calibration: Calibration,
     joint_lower_rad: dict[str, np.ndarray],
     salvage: bool = False,
+    allocate: FrameAllocator | None = None,
 ) -> IngestedEpisode:
     """Stream one episode of a recording into paired RGB-D frames with robot joints at colour stamps.
 
@@ -296,6 +302,10 @@ def ingest_episode(
 
     Every bad input is an ``InputError`` naming file, topic, frame (message index within its topic)
     and key. ``salvage=True`` converts what precedes damage in a truncated or corrupt file.
+
+    ``allocate``: where the frames go while collected and the output's ``rgb`` / ``depth_mm`` (None:
+    RAM). The pipeline passes one that maps files of its stage cache, so an episode of any length
+    keeps about two 8 MB blocks of frames resident instead of all of them (see ``FrameStore``).
     """
     for arm in config.arm_names:
         if arm not in calibration.arms:
@@ -304,4 +314,5 @@ def ingest_episode(
         if lower.shape != (N_ARM_JOINTS,):
             raise ValueError(f"joint_lower_rad[{arm!r}] must have shape (7,), got {lower.shape}")
     return with_recording(Path(span.file), salvage,
-                          lambda rec: _EpisodeIngest(rec, span, config, calibration, joint_lower_rad, salvage).run())
+                          lambda rec: _EpisodeIngest(rec, span, config, calibration, joint_lower_rad, salvage,
+                                                            allocate).run())

@@ -79,25 +79,32 @@ def interpolation_weights(joint_ns: np.ndarray, t: np.ndarray, a: np.ndarray, b:
 def arm_at_frames(enc: np.ndarray, arm_cal: ArmCalibration, lower: np.ndarray, a: np.ndarray, b: np.ndarray,
                   w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One arm's robot joints (N, 7) rad and gripper width (N,) m at the frames, from its encoder
-    readings ``enc`` (n_readings, 8): every reading mapped, then interpolated between ``a`` and ``b``."""
-    q = encoders_to_joints(enc[:, :N_ARM_JOINTS], arm_cal.encoder_zero_rad, arm_cal.joint_sign, lower)
-    width = encoders_to_gripper_width(enc[:, N_ARM_JOINTS], arm_cal.gripper)
+    readings ``enc`` (n_readings, 8): the readings ``a`` and ``b`` mapped, then interpolated between them.
+
+    Only the bracketing readings are mapped (the mapping is per reading, so the values are those of
+    mapping them all): a long episode's 100 Hz readings would otherwise make several temporaries of
+    all of them (memory flat in episode length, issue 12).
+    """
     if enc.shape[0] and a.size:
+        qa, qb = (encoders_to_joints(enc[i, :N_ARM_JOINTS], arm_cal.encoder_zero_rad, arm_cal.joint_sign, lower)
+                  for i in (a, b))
+        wa, wb = (encoders_to_gripper_width(enc[i, N_ARM_JOINTS], arm_cal.gripper) for i in (a, b))
         # Interpolate along the shorter way round: two readings either side of the 2 pi seam
         # of a joint's range must not sweep through the whole circle between them.
-        step = wrap_to_range(q[b] - q[a], np.full(N_ARM_JOINTS, -np.pi))
-        return wrap_to_range(q[a] + w * step, lower), width[a] + w[:, 0] * (width[b] - width[a])
+        step = wrap_to_range(qb - qa, np.full(N_ARM_JOINTS, -np.pi))
+        return wrap_to_range(qa + w * step, lower), wa + w[:, 0] * (wb - wa)
     return np.zeros((a.size, N_ARM_JOINTS)), np.zeros(a.size)
 
 
 def arm_stats(span: EpisodeSpan, joint_ns: np.ndarray, enc: np.ndarray, nan_readings: int) -> dict[str, Any]:
-    """Raw-encoder statistics over the readings inside the span, for the filter (frozen / NaN checks)."""
-    inside = np.ones(joint_ns.shape[0], dtype=bool)
-    if span.start_ns is not None:
-        inside &= joint_ns >= span.start_ns
-    if span.stop_ns is not None:
-        inside &= joint_ns <= span.stop_ns
-    e, ts = enc[inside], joint_ns[inside]
+    """Raw-encoder statistics over the readings inside the span, for the filter (frozen / NaN checks).
+
+    ``joint_ns`` is strictly increasing, so the span's readings are one slice: a view, not a copy of them.
+    """
+    i0 = int(np.searchsorted(joint_ns, span.start_ns, side="left")) if span.start_ns is not None else 0
+    i1 = int(np.searchsorted(joint_ns, span.stop_ns, side="right")) if span.stop_ns is not None else len(joint_ns)
+    i1 = max(i0, i1)
+    e, ts = enc[i0:i1], joint_ns[i0:i1]
     n = int(e.shape[0])
     out: dict[str, Any] = {"n_readings": n, "nan_readings": int(nan_readings)}
     if n:

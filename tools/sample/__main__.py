@@ -1,5 +1,5 @@
 """``python -m tools.sample --out DIR [--seed 0] [--episodes 3] [--short] [--mode recorded|teleop] [--hard]
-[--reach]``."""
+[--reach] [--long-minutes M [--long-scale 0.5]]``."""
 
 from __future__ import annotations
 
@@ -26,8 +26,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reach", action="store_true",
                         help="the reach task instead (RISE-2 learning proof): each arm picks its toy from a "
                              "randomised 3-D position, 36 short half-resolution episodes (see sample.reach_task)")
+    parser.add_argument("--long-minutes", type=float, default=None, metavar="M",
+                        help="instead: one episode of M minutes, a rendered ~3 s loop replayed with fresh stamps, "
+                             "no ground truth (memory against episode length; see sample.long_episode)")
+    parser.add_argument("--long-scale", type=float, default=None, metavar="S",
+                        help="image size of --long-minutes relative to 640x360 (default 0.5)")
     args = parser.parse_args(argv)
-    if args.reach:
+    if args.long_scale is not None and args.long_minutes is None:
+        parser.error("--long-scale needs --long-minutes")
+    if args.long_minutes is not None:
+        from tools.sample.long_episode import LONG_IMAGE_SCALE, generate_long_episode
+
+        scale = args.long_scale if args.long_scale is not None else LONG_IMAGE_SCALE
+        summary = generate_long_episode(args.out, args.long_minutes, seed=args.seed, image_scale=scale)
+    elif args.reach:
         from tools.sample.reach_task import DEFAULT_REACH_EPISODES, generate_reach_task
 
         summary = generate_reach_task(args.out, seed=args.seed, n_episodes=args.episodes or DEFAULT_REACH_EPISODES)
