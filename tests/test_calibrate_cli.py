@@ -32,7 +32,9 @@ def test_calibrate_sample_end_to_end(sample_with_session: Path, tmp_path: Path) 
     assert injected["injected"]["board_mount_translation_mm"] == 20.0
 
     out = tmp_path / "cal" / "calibration.yaml"
-    assert main([str(ds), "--out", str(out), "--frames", "24"]) == 0
+    # the paper's 40 play frames: with 24 the joint-zero error sat at the 0.2 deg target (0.201 on one
+    # machine, below on another); 40 reach 0.054 for ~20 s more
+    assert main([str(ds), "--out", str(out), "--frames", "40"]) == 0
     refined = load_calibration(out)  # the contract's format, validated on the way in
     truth = load_calibration(ds / "ground_truth" / "calibration.yaml")
     for arm, cal in refined.arms.items():

@@ -42,7 +42,6 @@ from tools.sample.generate import (
     plan_files,
 )
 from tools.sample.io import write_yaml
-from tools.sample.reach_task import scaled_intrinsics
 from tools.sample.render_frames import SampleRenderer
 from tools.sample.seeds import seeded_rng
 
@@ -66,7 +65,7 @@ def generate_long_episode(out_dir: str | Path, minutes: float, seed: int = 0,
         raise ValueError("minutes must be positive")
     out = Path(out_dir)
     gen = SampleGenerator(seed)
-    scene = dataclasses.replace(gen.scene, intrinsics=scaled_intrinsics(gen.scene.intrinsics, image_scale))
+    scene = dataclasses.replace(gen.scene, intrinsics=gen.scene.intrinsics.scaled(image_scale))
     gen.scene = scene
     gen.renderer = SampleRenderer(scene, gen.robot_urdf, gen.exo_urdf)
     fp = plan_files(scene, gen.fks, seed, 1, short=True)[0]

@@ -22,7 +22,6 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.calibration import CameraIntrinsics
 from tools.sample import shapes, timing
 from tools.sample.generate import (
     ENCODER_LEAD_S,
@@ -60,23 +59,13 @@ MAX_DRAWS = 50
 """Draws per episode before giving up on a reachable layout."""
 
 
-def scaled_intrinsics(intr: CameraIntrinsics, scale: float) -> CameraIntrinsics:
-    """The same camera at ``scale`` times the resolution (pixel centres kept: c' = (c + 0.5) s - 0.5)."""
-    K = np.array(intr.K, dtype=np.float64)
-    K[0, 0] *= scale
-    K[1, 1] *= scale
-    K[0, 2] = (K[0, 2] + 0.5) * scale - 0.5
-    K[1, 2] = (K[1, 2] + 0.5) * scale - 0.5
-    return CameraIntrinsics(width=round(intr.width * scale), height=round(intr.height * scale), K=K, D=intr.D)
-
-
 def reach_base_scene(scene: Scene, scale: float = IMAGE_SCALE) -> Scene:
     """The sample's scene at ``scale`` resolution with only the two target toys and their pedestals."""
     toys = [o for o in scene.objects if o.name in TOYS.values()]
     pedestals = [SceneObject(f"{o.side}_pedestal", shapes.box(PEDESTAL_SIZE_M), PEDESTAL_RGB,
                              shapes.pose((*o.T_world_object[:2, 3], -PEDESTAL_SIZE_M[2])))
                  for o in toys]
-    return dataclasses.replace(scene, intrinsics=scaled_intrinsics(scene.intrinsics, scale),
+    return dataclasses.replace(scene, intrinsics=scene.intrinsics.scaled(scale),
                                objects=[*toys, *pedestals])
 
 
