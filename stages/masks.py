@@ -19,7 +19,8 @@ The region is the union of
   hand landmarks, or a local SAM-2 checkpoint; off by default), gated by connectivity so that a
   false positive elsewhere in the scene (a poster, a doll) cannot erase part of the scene;
 * **temporal consistency**: pixels that were human in the last few frames and are still in front
-  of the background stay human, so the mask does not flicker when a link is broken for one frame.
+  of the background, at about the depth they were human at, stay human, so the mask does not flicker
+  when a link is broken for one frame (a surface revealed behind a passing arm is judged afresh).
 
 Kept foreground the rules are least sure of (touching the image border, tall, barely resting on
 the scene, or where a human just was) is returned as ``uncertain`` so a user without ground truth
@@ -63,7 +64,11 @@ class MaskConfig:
         of a person near a surface behind it (a sleeve above the table, a torso's lower edge) is
         within the sensor tolerance of it, yet it is the person.
     persist_frames: how many frames a pixel stays human after it stops being connected to a seed,
-        as long as it is still in front of the background.
+        as long as it is still in front of the background and on about the surface it was human on.
+    persist_tol_mm, persist_tol_frac: "about the surface": its depth within ``persist_tol_mm +
+        persist_tol_frac * z`` of its depth when last human. A person moves a few centimetres in the
+        few frames a pixel persists; what shows once the arm has passed (a carried toy the forearm hid,
+        ~0.25 m behind it, and its rim) is another surface, not the arm's trail.
     grip_radius_m, grip_tol_mm: the *grip zone* -- pixels within this metric radius of the rendered
         gripper fingers whose depth is within the tolerance of the fingers' depth -- holds the
         grasped object, which must stay in the image even where it touches the forearm in the
@@ -102,6 +107,8 @@ class MaskConfig:
     min_component_px: int = 20
     fg_grow_frac: float = 0.35
     persist_frames: int = 3
+    persist_tol_mm: float = 60.0
+    persist_tol_frac: float = 0.03
     grip_radius_m: float = 0.04
     grip_tol_mm: float = 40.0
     scene_rule: bool = True
@@ -768,6 +775,8 @@ class HumanMasker:
             self._height_a = support.height_coefficients(K, self.background_mm.shape)
         # frames since each pixel was last human; 255 = never / long ago
         self._age = np.full(self.background_mm.shape, 255, dtype=np.uint8)
+        # each pixel's depth when it was last human (persistence holds on that surface only)
+        self._human_depth = np.zeros(self.background_mm.shape, dtype=np.uint16)
         # the previous frame's objects and depth (scene rule: an object stays one while it lies still)
         self._objects_prev: np.ndarray | None = None
         self._objects_depth_prev: np.ndarray | None = None
@@ -842,7 +851,12 @@ class HumanMasker:
         np.minimum(self._age, 254, out=self._age)  # in place, saturating at 255 ("long ago")
         np.add(self._age, 1, out=self._age)
         recent = fg & (self._age <= cfg.persist_frames) & ~objects
+        if recent.any():
+            # ... on the surface it was human on: a toy (and its rim) revealed behind a passing arm, 0.25 m
+            # behind it, is not the arm's trail; it is judged afresh (kept, held or person) like any surface
+            recent &= self._same_surface_as_human(depth_mm)
         np.copyto(self._age, 0, where=connected)
+        np.copyto(self._human_depth, depth_mm, where=connected & (depth_mm > 0))  # a hole says nothing of it
         hands = dilate(connected | recent, cfg.human_dilate_px)
         if still is not None and cfg.plate_tol > 0:
             self._trim_to_plate(hands, connected | recent, rgb)
@@ -863,6 +877,14 @@ class HumanMasker:
             cv2.copyTo(rgb, learn.view(np.uint8), self._plate)
             np.logical_or(self._plate_ok, learn, out=self._plate_ok)
         return MaskResult(human=human, exo=exo, hands=hands & ~exo, uncertain=uncertain)
+
+    def _same_surface_as_human(self, depth_mm: np.ndarray) -> np.ndarray:
+        """(H, W) bool: depth within the persistence tolerance of the pixel's depth when last human
+        (saturating uint16 OpenCV arithmetic, as :func:`depth_edges`: a few whole-image passes)."""
+        cfg = self.config
+        d = np.ascontiguousarray(depth_mm, dtype=np.uint16)
+        tol = cv2.addWeighted(d, cfg.persist_tol_frac, d, 0.0, cfg.persist_tol_mm, dtype=cv2.CV_16U)
+        return cv2.compare(cv2.absdiff(d, self._human_depth), tol, cv2.CMP_LE) > 0
 
     def _trim_to_plate(self, hands: np.ndarray, grown_from: np.ndarray, rgb: np.ndarray) -> None:
         """Drop (in place) the pixels the dilation added to ``hands`` that look as the still scene did there."""
