@@ -6,6 +6,7 @@ import json
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -249,7 +250,9 @@ def test_human_left_and_object_kept_by_hand() -> None:
     assert set(human) == set(HUMAN_LEGEND) and set(obj) == set(OBJECT_LEGEND)  # every case named, even empty
     assert human["exo_arm"] | {"psnr_region_db": 0, "psnr_human_db": 0} == {
         "code": 1, "human_left_frac": 1 / 2, "px": 3, "indistinct_px": 1, "left_px": 1, "other_px": 0,
-        "hidden_px": 0, "psnr_region_db": 0, "psnr_human_db": 0}
+        "hidden_px": 0, "psnr_region_db": 0, "psnr_human_db": 0,
+        "human_left_strict_frac": 1 / 2, "left_strict_px": 1}  # a sharp camera: the strict test is the test
+    assert s["human_left_strict_frac"] == s["human_left_frac"] and s["sensor_blur_sigma_px"] == 0.0
     assert "psnr_inpaint_db" not in s and "psnr_inpaint_db" not in human["exo_arm"]  # renamed, no alias
     assert human["border_hand"]["human_left_frac"] == 1 / 4 and human["border_hand"]["px"] == 4
     assert human["border_hand"]["other_px"] == 1
@@ -482,3 +485,38 @@ def test_object_passed_through_is_kept_only_where_the_recording_shows_it() -> No
     without = _exact(object_legend=OBJECT_LEGEND)
     without.add(adapted, truth, region, None, no, flying, true_depth, object_case=object_case)
     assert without.summary()["object_kept_px"] == 0 and without.summary()["object_kept_input_px"] == 0
+
+
+def test_human_left_is_judged_against_what_the_blurring_camera_saw() -> None:
+    # A wood-grain-like truth (2-px dark/light stripes), a skin-coloured arm over all of it in the recording.
+    # Filling the arm's pixels with the background *as the camera saw it* (blurred) is a perfect removal, but
+    # against the sharp truth the blurred dark stripes lie on the way to the light skin: the strict test
+    # counts them as the human left. The sensor-aware test does not, and still catches the arm left as
+    # the camera saw it.
+    h, w, sigma = 8, 16, 0.8
+    truth = np.zeros((h, w, 3), np.uint8)
+    truth[:, :] = (40, 30, 20)
+    truth[:, (np.arange(w) // 2) % 2 == 1] = (200, 170, 130)
+    recorded = np.zeros_like(truth)
+    recorded[:] = (110, 90, 65)  # the skin: close to the dark stripes as the camera mixes them with the light
+    human_case = np.ones((h, w), np.uint8)
+    no_robot = np.zeros((h, w), bool)
+    depth = np.full((h, w), 1000, np.uint16)
+
+    def left(adapted: np.ndarray, blur_px: float) -> dict:
+        acc = FidelityAccumulator(human_legend=HUMAN_LEGEND, chroma_sigma_px=0.0, sensor_blur_sigma_px=blur_px)
+        acc.add(adapted, truth, human_case > 0, None, no_robot, depth, depth, recorded_rgb=recorded,
+                human_case=human_case)
+        return acc.summary()
+
+    def camera(rgb: np.ndarray) -> np.ndarray:
+        return cv2.GaussianBlur(rgb, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+
+    removed = left(camera(truth), sigma)
+    assert removed["human_left_strict_frac"] > 0.2  # the strict test's false "left" on the blurred stripes
+    assert removed["human_left_frac"] == 0.0
+    assert removed["cases"]["human"]["exo_arm"]["left_strict_px"] == removed["human_left_strict_px"]
+    kept = left(camera(recorded), sigma)  # the arm passed through: left under both tests
+    assert kept["human_left_frac"] == 1.0 and kept["human_left_strict_frac"] == 1.0
+    sharp_camera = left(camera(truth), 0.0)  # no sensor blur known: the test is the strict one
+    assert sharp_camera["human_left_frac"] == sharp_camera["human_left_strict_frac"] > 0.2

@@ -32,6 +32,7 @@ ROWS = (
     ("depth_region_median_mm", "depth error, human/exo, median", "mm", "{:.1f}"),
     ("depth_region_p95_mm", "depth error, human/exo, p95", "mm", "{:.1f}"),
     ("human_left_frac", "human pixels left", "", "{:.5f}"),
+    ("human_left_strict_frac", "  judged vs sharp renders", "", "{:.5f}"),
     ("human_indistinct_px", "human pixels indistinct", "px", "{:d}"),
     ("human_other_px", "human pixels now something else", "px", "{:d}"),
     ("human_hidden_px", "human px hiding an object (apart)", "px", "{:d}"),
@@ -65,7 +66,9 @@ def format_table(result: dict) -> str:
     for kind, cases in (result.get("cases") or {}).items():
         key, word, fmt = CASE_ROWS[kind]
         for name, case in (cases or {}).items():
-            lines.append(_row(f"  {kind} {word}: {name}", key, case.get(key), "", fmt) + f"  ({case['px']} px)")
+            strict = case.get("human_left_strict_frac") if kind == "human" else None
+            extra = f", sharp {strict:.5f}" if isinstance(strict, float) and not math.isnan(strict) else ""
+            lines.append(_row(f"  {kind} {word}: {name}", key, case.get(key), "", fmt) + f"  ({case['px']} px{extra})")
     lines.append(RENAME_NOTE)
     lines.append(f"{result.get('frames', 0)} frames over {len(result.get('episodes', []))} episodes")
     return "\n".join(lines)

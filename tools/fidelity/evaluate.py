@@ -75,6 +75,15 @@ def case_legends(dataset_dir: Path) -> tuple[dict[str, int], dict[str, int]]:
     return legend("human_cases"), legend("object_cases")
 
 
+def sensor_blur_sigma_px(dataset_dir: Path) -> float:
+    """The recording camera's optical blur (``sensor_model.rgb_blur_sigma_px`` of ``ground_truth/info.json``;
+    0 when absent): the truth it blurred, for the human test (:class:`FidelityAccumulator`)."""
+    path = Path(dataset_dir) / "ground_truth" / "info.json"
+    info = json.loads(path.read_text()) if path.is_file() else {}
+    model = info.get("sensor_model") if isinstance(info.get("sensor_model"), dict) else {}
+    return float(model.get("rgb_blur_sigma_px") or 0.0)
+
+
 def frame_truth(gt: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray | None]:
     """The optional per-frame ground truth :meth:`FidelityAccumulator.add` takes (None for missing keys)."""
     keys = ("recorded_rgb", "human_case", "object_case", "hidden_object_mask")
@@ -307,7 +316,8 @@ def evaluate_dataset(dataset_dir: Path, converted_root: Path, max_episodes: int 
     _ds, episodes, airexo = open_converted(converted_root)
     silhouette = RobotSilhouette(dataset_dir, airexo) if airexo.get("arms") else None
     human_legend, object_legend = case_legends(dataset_dir)
-    total = FidelityAccumulator(human_legend=human_legend, object_legend=object_legend)
+    blur_px = sensor_blur_sigma_px(dataset_dir)
+    total = FidelityAccumulator(human_legend=human_legend, object_legend=object_legend, sensor_blur_sigma_px=blur_px)
     per_episode = []
     gts = [dict(np.load(f)) for f in gt_files] if len(gt_files) != len(episodes) else None
     # a ground-truth-only folder (no recordings to read): objects are judged by truth colour and depth alone
@@ -320,7 +330,7 @@ def evaluate_dataset(dataset_dir: Path, converted_root: Path, max_episodes: int 
             gt_index = min(range(len(gts)), key=lambda j: _joint_distance(ep.joints, gts[j]["joints"]))
             gt = gts[gt_index]
         frames = align_monotone(ep.joints.astype(np.float64), gt["joints"].astype(np.float64))
-        acc = FidelityAccumulator(human_legend=human_legend, object_legend=object_legend)
+        acc = FidelityAccumulator(human_legend=human_legend, object_legend=object_legend, sensor_blur_sigma_px=blur_px)
         for i, rgb, depth in ep.frames():
             k = frames[i]
             robot = None

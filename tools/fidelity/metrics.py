@@ -32,7 +32,13 @@
     robot frame shows an object the recording hides behind the operator (``hidden_object_mask``) are
     counted apart too (``human_hidden_px``): the truth there is not the scene behind the person but an
     object no frame showed, and a correct fill (the table behind) can look like the person when skin
-    and table are alike;
+    and table are alike. Both ends of that line are the clean renders, but the adapted frame is made
+    of what the *camera* saw (optical blur mixes a textured background's neighbours, and along a wood
+    grain edge that mix can lie on the way to a skin colour): with ``sensor_blur_sigma_px`` (the ground
+    truth's ``sensor_model.rgb_blur_sigma_px``) the truth and the recorded frame are first blurred as
+    the camera blurs, so a faithfully filled background is not counted as the human.
+    ``human_left_strict_frac`` (and ``left_strict_px`` per case) is the same test against the sharp
+    renders, reported beside;
   - ``object_kept_frac``: over the true object pixels that are not true robot pixels, the fraction
     *kept*: colour within :data:`OBJECT_KEPT_DIST` of the truth, OR (with the adapted depth) depth within
     the frame's noise tolerance of the true depth (:func:`object_depth_tol_mm`). The colour test alone
@@ -248,6 +254,25 @@ def _case_names(legend: dict[str, int], seen: np.ndarray) -> list[tuple[str, int
     return [(named.get(c, f"case_{c}"), c) for c in codes]
 
 
+def _camera_blur(rgb: np.ndarray, sigma_px: float) -> np.ndarray:
+    """``rgb`` through a Gaussian optical blur of ``sigma_px`` (uint8 in and out, as a camera delivers it)."""
+    return cv2.GaussianBlur(rgb, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+
+
+def _human_line_test(adapted: np.ndarray, truth: np.ndarray, recorded: np.ndarray, hidden: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel (codec-space rows): (distinct, on_line, left) of the human test (see the module docstring)."""
+    towards = recorded - truth
+    sep_sq = np.einsum("...c,...c->...", towards, towards)
+    distinct = sep_sq > HUMAN_DISTINCT_DIST**2
+    # position along truth -> recorded (0 at the truth, 1 at the recorded colour) and distance off that line
+    along = np.einsum("...c,...c->...", adapted - truth, towards) / np.maximum(sep_sq, 1e-6)
+    on_line = _sq_dist_f(adapted, truth + along[:, None] * towards) <= OBJECT_KEPT_DIST**2
+    # strictly past the midpoint (= strictly nearer the recorded colour): a pixel halfway counts as removed
+    left = distinct & ~hidden & on_line & (along > 0.5)
+    return distinct, on_line, left
+
+
 @dataclass
 class FidelityAccumulator:
     """Accumulates the metrics over frames (and episodes); :meth:`summary` gives the report's numbers.
@@ -280,6 +305,10 @@ class FidelityAccumulator:
     human_other_px: np.ndarray = field(default_factory=_zeros)
     human_hidden_px: np.ndarray = field(default_factory=_zeros)
     """Per case code: pixels where the truth shows an object the recording hid behind the human (not judged)."""
+    human_left_strict_px: np.ndarray = field(default_factory=_zeros)
+    """Per case code: ``human_left_px`` judged against the sharp renders (no sensor blur)."""
+    human_distinct_strict_px: np.ndarray = field(default_factory=_zeros)
+    """Per case code: the denominator of ``human_left_strict_frac`` (distinct, not hidden, sharp renders)."""
     """Per case code: distinct pixels whose adapted colour is neither the human's nor the truth's."""
     human_case_psnr_region: dict[int, list[float]] = field(default_factory=dict)
     """Per case code: per-frame PSNR over the case's pixels that are not true robot pixels."""
@@ -296,6 +325,8 @@ class FidelityAccumulator:
     """Per case code: kept pixels that failed colour and depth but are the input frame's (passed through)."""
     object_case_psnr: dict[int, list[float]] = field(default_factory=dict)
     chroma_sigma_px: float = CHROMA_SIGMA_PX
+    sensor_blur_sigma_px: float = 0.0
+    """The recording camera's optical blur (Gaussian sigma, px): the human test's references are blurred by it."""
 
     def add(
         self,
@@ -346,16 +377,24 @@ class FidelityAccumulator:
             sigma = self.chroma_sigma_px
             ycc, true_ycc = codec_space(rgb, sigma), codec_space(true_rgb, sigma)  # once per frame, for both
             if human:
-                self._add_human(rgb, true_rgb, ycc, true_ycc, codec_space(recorded_rgb, sigma), human_case,
-                                true_robot_mask, hidden_object_mask)
+                recorded_ycc = codec_space(recorded_rgb, sigma)
+                if self.sensor_blur_sigma_px > 0:
+                    sensed_true = codec_space(_camera_blur(true_rgb, self.sensor_blur_sigma_px), sigma)
+                    sensed_recorded = codec_space(_camera_blur(recorded_rgb, self.sensor_blur_sigma_px), sigma)
+                else:  # a sharp camera: the strict test is the test
+                    sensed_true = sensed_recorded = None
+                self._add_human(rgb, true_rgb, ycc, true_ycc, recorded_ycc, human_case, true_robot_mask,
+                                hidden_object_mask, sensed_true, sensed_recorded)
             if object_case is not None:
                 self._add_object(rgb, true_rgb, ycc, true_ycc, object_case, true_robot_mask, region, depth_mm,
                                  true_depth_mm, input_rgb)
 
     def _add_human(self, rgb: np.ndarray, true_rgb: np.ndarray, ycc: np.ndarray, true_ycc: np.ndarray,
                    recorded_ycc: np.ndarray, human_case: np.ndarray, true_robot_mask: np.ndarray,
-                   hidden_object: np.ndarray | None = None) -> None:
-        """Human metrics of one frame (``*_ycc``: :func:`codec_space` of the adapted, true and recorded frames)."""
+                   hidden_object: np.ndarray | None = None, sensed_true_ycc: np.ndarray | None = None,
+                   sensed_recorded_ycc: np.ndarray | None = None) -> None:
+        """Human metrics of one frame (``*_ycc``: :func:`codec_space` of the adapted, true and recorded frames;
+        ``sensed_*``: of the true and recorded frames as the camera blurs them, the references of ``left``)."""
         self.human_frames += 1
         in_human = human_case > 0
         # per-case PSNR over the whole case region, robot overlap included (as psnr_human_db)
@@ -367,18 +406,15 @@ class FidelityAccumulator:
         pool = in_human & ~true_robot_mask
         codes = human_case[pool]
         err_true = _sq_dist(rgb[pool], true_rgb[pool])
-        adapted, recorded, truth = ycc[pool], recorded_ycc[pool], true_ycc[pool]
-        towards = recorded - truth
-        sep_sq = np.einsum("...c,...c->...", towards, towards)
-        distinct = sep_sq > HUMAN_DISTINCT_DIST**2
-        hidden = np.zeros_like(distinct) if hidden_object is None else hidden_object[pool]
+        adapted = ycc[pool]
+        hidden = np.zeros(codes.shape, bool) if hidden_object is None else hidden_object[pool]
+        distinct, on_line, left = _human_line_test(adapted, true_ycc[pool], recorded_ycc[pool], hidden)
+        self.human_left_strict_px += _codes_bincount(codes[left])
+        self.human_distinct_strict_px += _codes_bincount(codes[distinct & ~hidden])
+        if sensed_true_ycc is not None and sensed_recorded_ycc is not None:
+            distinct, on_line, left = _human_line_test(adapted, sensed_true_ycc[pool], sensed_recorded_ycc[pool],
+                                                       hidden)
         judged = distinct & ~hidden
-        # position along truth -> recorded (0 at the truth, 1 at the recorded colour) and distance off that line
-        along = np.einsum("...c,...c->...", adapted - truth, towards) / np.maximum(sep_sq, 1e-6)
-        off_sq = _sq_dist_f(adapted, truth + along[:, None] * towards)
-        on_line = off_sq <= OBJECT_KEPT_DIST**2
-        # strictly past the midpoint (= strictly nearer the recorded colour): a pixel halfway counts as removed
-        left = judged & on_line & (along > 0.5)
         self.human_px += _codes_bincount(codes)
         self.human_indistinct_px += _codes_bincount(codes[~distinct])
         self.human_hidden_px += _codes_bincount(codes[hidden & distinct])
@@ -426,7 +462,7 @@ class FidelityAccumulator:
         for name in ("inter", "union", "frames", "human_frames", "object_frames"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
         for name in ("human_px", "human_indistinct_px", "human_left_px", "human_other_px", "human_hidden_px",
-                     "object_px",
+                     "human_left_strict_px", "human_distinct_strict_px", "object_px",
                      "object_kept_px", "object_kept_depth_px", "object_kept_input_px"):
             getattr(self, name)[:] += getattr(other, name)
         self.depth.counts += other.depth.counts
@@ -479,6 +515,10 @@ class FidelityAccumulator:
             "human_left_px": int(self.human_left_px.sum()) if human else None,
             "human_other_px": int(self.human_other_px.sum()) if human else None,
             "human_hidden_px": int(self.human_hidden_px.sum()) if human else None,
+            "human_left_strict_frac": _frac(int(self.human_left_strict_px.sum()),
+                                            int(self.human_distinct_strict_px.sum())) if human else float("nan"),
+            "human_left_strict_px": int(self.human_left_strict_px.sum()) if human else None,
+            "sensor_blur_sigma_px": self.sensor_blur_sigma_px,
             "object_kept_frac": _frac(int(self.object_kept_px.sum()), int(self.object_px.sum())) if obj
             else float("nan"),
             "object_px": int(self.object_px.sum()) if obj else None,
@@ -496,7 +536,10 @@ class FidelityAccumulator:
                        "psnr_human_db": mean(self.human_case_psnr_human.get(c, [])),
                        "px": int(self.human_px[c]), "indistinct_px": int(self.human_indistinct_px[c]),
                        "left_px": int(self.human_left_px[c]), "other_px": int(self.human_other_px[c]),
-                       "hidden_px": int(self.human_hidden_px[c])}
+                       "hidden_px": int(self.human_hidden_px[c]),
+                       "human_left_strict_frac": _frac(int(self.human_left_strict_px[c]),
+                                                       int(self.human_distinct_strict_px[c])),
+                       "left_strict_px": int(self.human_left_strict_px[c])}
                 for name, c in _case_names(self.human_legend, self.human_px)}
         if obj:
             cases["object"] = {
