@@ -281,6 +281,35 @@ class TreeKinematics:
         return {fk.chain.idx_to_frame[i]: T[i].reshape(*batch, 4, 4) for i in range(T.shape[0])}
 
 
+class LinkPosesByFrame:
+    """Every link's ``T_base_link`` for one frame at a time, computed when asked.
+
+    What a renderer needs per frame, without holding (N, 4, 4) per link for a whole episode (14 links,
+    two arms, robot and exoskeleton: ~52 MB for 10 minutes at 12 fps). :meth:`at` runs the same numpy FK
+    as :meth:`ArmKinematics.link_poses` on that frame alone; the last frame asked is kept.
+    """
+
+    def __init__(self, kinematics: ArmKinematics, q_rad: np.ndarray, gripper_width_m: np.ndarray) -> None:
+        self.kinematics = kinematics
+        self.q_rad = np.asarray(q_rad, dtype=np.float64)
+        self.gripper_width_m = np.asarray(gripper_width_m, dtype=np.float64)
+        if self.q_rad.ndim != 2 or self.gripper_width_m.shape != self.q_rad.shape[:1]:
+            raise ValueError(f"joints {self.q_rad.shape} / gripper {self.gripper_width_m.shape} do not match")
+        self._last: tuple[int, dict[str, np.ndarray]] | None = None
+
+    def __len__(self) -> int:
+        return int(self.q_rad.shape[0])
+
+    def at(self, frame: int) -> dict[str, np.ndarray]:
+        """{link: (4, 4) T_base_link} at ``frame``."""
+        if self._last is not None and self._last[0] == frame:
+            return self._last[1]
+        poses = self.kinematics.link_poses(self.q_rad[frame:frame + 1], self.gripper_width_m[frame:frame + 1])
+        out = {link: T[0] for link, T in poses.items()}
+        self._last = (frame, out)
+        return out
+
+
 class ArmKinematics:
     """One arm of a URDF: TCP pose from its joints, and every link's pose (gripper fingers included).
 

@@ -194,8 +194,9 @@ def adapt_ingested(ctx: RunContext, ingested: Any, visual: Any = None, reference
     # the filter are shared by --visual passthrough and adapt, and a new exoskeleton URDF re-runs visual only.
     # (the pose stage's own chains serve for the robot's links: link poses do not depend on the TCP)
     robot_kin = arm_kinematics(ctx)
+    # per frame, when the renderer asks: (N, 4, 4) per link would grow with the episode (memory flat in length)
     pose = encoder_to_pose(ingested, cfg, ctx.calibration, robot_kin, link_arms=robot_kin,
-                           exo_arms=exo_kinematics(ctx))
+                           exo_arms=exo_kinematics(ctx), links_by_frame=True)
     # loaded only where the chain would reach the refiner (an empty episode never does)
     diffusion = controlnet_models(vcfg.controlnet) if vcfg.refine == "controlnet" and ingested.n_frames else None
     out = None if allocate is None else visual_outputs(allocate, *ingested.rgb.shape[:3])

@@ -12,7 +12,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from kinematics.chain import ArmKinematics
+from kinematics.chain import ArmKinematics, LinkPosesByFrame
 from kinematics.mapping import rotation_to_6d
 from schemas.calibration import Calibration
 from schemas.config import DatasetConfig
@@ -37,12 +37,15 @@ def count_limit_violations(q_rad: np.ndarray, lower_rad: np.ndarray, upper_rad: 
 
 def encoder_to_pose(ep: IngestedEpisode, config: DatasetConfig, calibration: Calibration,
                     arms: dict[str, ArmKinematics], link_arms: Mapping[str, ArmKinematics] | None = None,
-                    exo_arms: Mapping[str, ArmKinematics] | None = None) -> PoseEpisode:
+                    exo_arms: Mapping[str, ArmKinematics] | None = None, links_by_frame: bool = False
+                    ) -> PoseEpisode:
     """TCP poses (camera frame), ``observation.state`` and ``observation.joints`` for every frame of ``ep``.
 
     Given ``link_arms`` (the robot's kinematics; ``link_poses`` does not depend on the TCP, so ``arms``
     serves), also every robot link's pose, and given ``exo_arms`` too (the exoskeleton's, when its URDF
     is not the robot's) every exoskeleton link's, posed by the same joints: what the visual stage renders.
+    ``links_by_frame``: those as :class:`~kinematics.chain.LinkPosesByFrame` per arm (each frame's poses
+    computed when the renderer asks: memory flat in episode length) instead of (N, 4, 4) arrays.
     """
     n = ep.n_frames
     T_camera_tcp: dict[str, np.ndarray] = {}
@@ -68,9 +71,11 @@ def encoder_to_pose(ep: IngestedEpisode, config: DatasetConfig, calibration: Cal
         joint_blocks.append(np.concatenate([q, width[:, None]], axis=1))
         violations[arm] = count_limit_violations(q, arms[arm].joint_lower_rad, arms[arm].joint_upper_rad)
         if robot_links is not None and link_arms is not None:
-            robot_links[arm] = link_arms[arm].link_poses(q, width)
+            robot_links[arm] = (LinkPosesByFrame(link_arms[arm], q, width) if links_by_frame  # type: ignore[assignment]
+                                else link_arms[arm].link_poses(q, width))
         if exo_links is not None and exo_arms is not None:
-            exo_links[arm] = exo_arms[arm].link_poses(q, width)
+            exo_links[arm] = (LinkPosesByFrame(exo_arms[arm], q, width) if links_by_frame  # type: ignore[assignment]
+                              else exo_arms[arm].link_poses(q, width))
     n_arms = len(config.arm_names)
     state = np.concatenate(state_blocks, axis=1) if state_blocks else np.zeros((n, 0))
     joints = np.concatenate(joint_blocks, axis=1) if joint_blocks else np.zeros((n, 0))

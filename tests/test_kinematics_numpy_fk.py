@@ -135,3 +135,23 @@ def test_the_pose_path_imports_no_torch() -> None:
             "print(sorted(m for m in ('torch', 'pytorch_kinematics') if m in sys.modules))\n")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_link_poses_by_frame_are_the_batch_poses_bit_for_bit() -> None:
+    # the renderers' per-frame FK must pose the robot exactly as the episode's batched FK did
+    from kinematics.chain import LinkPosesByFrame
+
+    arm = ArmKinematics(resolve_urdf("builtin:rizon4"), ARM_JOINTS)
+    rng = np.random.default_rng(7)
+    q = rng.uniform(-3.0, 3.0, (40, 7))
+    width = rng.uniform(0.0, 0.1, 40)
+    batch = arm.link_poses(q, width)
+    by_frame = LinkPosesByFrame(arm, q, width)
+    assert len(by_frame) == 40
+    for i in (0, 17, 39, 17):
+        frame = by_frame.at(i)
+        assert list(frame) == list(batch)
+        for link, T in frame.items():
+            assert T.shape == (4, 4) and np.array_equal(T, batch[link][i]), (i, link)
+    with pytest.raises(ValueError, match="do not match"):
+        LinkPosesByFrame(arm, q, width[:3])

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from kinematics.chain import LinkPosesByFrame
 from stages.visual.frames import ExoFrame, RobotFrame
 
 
@@ -41,7 +42,8 @@ class EpisodeRenders:
     """:class:`RenderSource` for an episode: robot and exoskeleton URDFs posed by the recorded joints.
 
     One renderer per model (``models``: geometry built once and reused across episodes, parts moved per
-    frame); the link poses (arm -> link -> (N, 4, 4) ``T_base_link``) are the pose stage's, for all frames.
+    frame); the link poses (arm -> link -> (N, 4, 4) ``T_base_link``, or per arm a
+    :class:`~kinematics.chain.LinkPosesByFrame` that computes one frame's when asked) are the pose stage's.
     Both models are posed by the same robot joint angles (the exoskeleton is kinematically isomorphic to the
     robot, which is the point of its design), so ``exo_link_poses`` may be ``robot_link_poses``.
     """
@@ -49,8 +51,8 @@ class EpisodeRenders:
     def __init__(
         self,
         models: RenderModels,
-        robot_link_poses: Mapping[str, Mapping[str, np.ndarray]],
-        exo_link_poses: Mapping[str, Mapping[str, np.ndarray]],
+        robot_link_poses: Mapping[str, Mapping[str, np.ndarray] | LinkPosesByFrame],
+        exo_link_poses: Mapping[str, Mapping[str, np.ndarray] | LinkPosesByFrame],
         T_camera_base: Mapping[str, np.ndarray],
         seed_links: Sequence[str] = ("link7",),
         grip_links: Sequence[str] = ("left_finger", "right_finger"),
@@ -83,13 +85,18 @@ class EpisodeRenders:
         self._grip_lut = np.zeros(n_ids, bool)
         self._grip_lut[self._grip_ids + 1] = True
 
-    def _poses(self, parts: dict[str, dict[str, list[int]]], poses: dict[str, dict[str, np.ndarray]], i: int
+    def _poses(self, parts: dict[str, dict[str, list[int]]],
+               poses: Mapping[str, Mapping[str, np.ndarray] | LinkPosesByFrame], i: int
                ) -> dict[int, np.ndarray]:
         from render.renderer import part_poses_from_links
 
         out: dict[int, np.ndarray] = {}
         for arm in self._arms:
-            out.update(part_poses_from_links(parts[arm], self._T[arm], poses[arm], frame=i, strict=False))
+            links = poses[arm]
+            if isinstance(links, LinkPosesByFrame):  # computed for this frame only
+                out.update(part_poses_from_links(parts[arm], self._T[arm], links.at(i), strict=False))
+            else:
+                out.update(part_poses_from_links(parts[arm], self._T[arm], links, frame=i, strict=False))
         return out
 
     def exo(self, i: int) -> ExoFrame:
