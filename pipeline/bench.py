@@ -213,13 +213,8 @@ def bench(dataset: str | Path, *, workers: int | None = None, json_path: str | P
         # Imports and kinematics chains are built once per worker process; keep that out of the numbers.
         executor.warm(warm_up, str(Path(dataset).absolute()))
         for name, spec in (("full", default_pipeline(visual)), ("floor", floor_pipeline())):
-            opts = AdaptOptions(workers=workers, use_cache=False, salvage=salvage, visual=visual, quiet=True)
-            idle_mb = PeakRSS().sample() / 2**20
-            with PeakRSS() as rss:
-                t0 = time.perf_counter()
-                report = adapt(dataset, Path(tmp) / name, opts, spec=spec, log=None, executor=executor)
-                wall = time.perf_counter() - t0
-            runs[name] = {"report": report, "wall_s": wall, "peak_rss_mb": rss.peak_mb, "idle_rss_mb": idle_mb}
+            runs[name] = _timed_run(dataset, Path(tmp) / name, executor, visual=visual, salvage=salvage, spec=spec,
+                                    workers=workers)
         description = executor.description
         n_main = executor.n_workers if description.startswith("LocalCluster") else None
     extra: dict[str, Any] = {}

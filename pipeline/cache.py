@@ -182,23 +182,16 @@ def _json_default(obj: Any) -> Any:
 
 # ── frames on disk: memory maps whose pages do not stay resident ────
 
-def _root_mmap(arr: np.ndarray) -> mmap.mmap | None:
-    """The ``mmap`` under a memory-mapped array or a view of one (None for an array in RAM)."""
-    base: Any = arr
-    while isinstance(base, np.ndarray):
-        base = base.base
-    return base if isinstance(base, mmap.mmap) else None
-
-
-def _copy_on_write(arr: np.ndarray) -> bool:
-    """Whether any memory map in ``arr``'s base chain is private (mode ``c``): a plain view of one has no
-    ``mode`` of its own, so the whole chain is asked."""
+def _shared_mmap(arr: np.ndarray) -> mmap.mmap | None:
+    """The shared ``mmap`` under a memory-mapped array or a view of one; None for an array in RAM or one
+    over a copy-on-write map (mode ``c``: a plain view of one has no ``mode`` of its own, so the whole base
+    chain is asked)."""
     base: Any = arr
     while isinstance(base, np.ndarray):
         if isinstance(base, np.memmap) and base.mode == "c":
-            return True
+            return None
         base = base.base
-    return False
+    return base if isinstance(base, mmap.mmap) else None
 
 
 def release_pages(arr: np.ndarray) -> None:
@@ -208,8 +201,8 @@ def release_pages(arr: np.ndarray) -> None:
     would discard): their contents live on in the file and the page cache, and the next access maps them
     again. The whole mapping is released, so a part being written is mapped again on its next write.
     """
-    mm = _root_mmap(arr)
-    if mm is None or _copy_on_write(arr):
+    mm = _shared_mmap(arr)
+    if mm is None:
         return
     with contextlib.suppress(ValueError, OSError):  # closed meanwhile (its array is gone)
         mm.madvise(mmap.MADV_DONTNEED)
@@ -229,7 +222,7 @@ class ResidentPages:
         self._pid = os.getpid()
 
     def watch(self, arr: np.ndarray) -> None:
-        if _root_mmap(arr) is None:
+        if _shared_mmap(arr) is None:  # in RAM, or private pages that must stay
             return
         with self._lock:
             if self._pid != os.getpid():  # a forked child: the parent's thread is not here

@@ -65,15 +65,17 @@ class PoseEpisode:
 
     ``robot_link_poses`` / ``exo_link_poses`` (arm -> link -> (N, 4, 4) ``T_base_link``, float64) are what
     the visual stage renders from; present only when the pipeline adapts the images, and ``exo_link_poses``
-    only when the exoskeleton's URDF is not the robot's (else the robot's serve both).
+    only when the exoskeleton's URDF is not the robot's (else the robot's serve both). With
+    ``encoder_to_pose(..., links_by_frame=True)`` (the pipeline's visual adapter) each arm's value is a
+    ``kinematics.chain.LinkPosesByFrame`` instead (``.at(i)`` -> link -> (4, 4)), computed per frame.
     """
 
     T_camera_tcp: dict[str, np.ndarray]  # arm -> (N, 4, 4)
     state: np.ndarray  # (N, 10 * arms) float32
     joints: np.ndarray  # (N, 8 * arms) float32
     joint_limit_violations: dict[str, int] = field(default_factory=dict)  # arm -> frames outside limits
-    robot_link_poses: dict[str, dict[str, np.ndarray]] | None = None  # arm -> link -> (N, 4, 4)
-    exo_link_poses: dict[str, dict[str, np.ndarray]] | None = None  # arm -> link -> (N, 4, 4)
+    robot_link_poses: dict[str, Any] | None = None  # arm -> link -> (N, 4, 4), or arm -> LinkPosesByFrame
+    exo_link_poses: dict[str, Any] | None = None  # as robot_link_poses
 
 
 @dataclass

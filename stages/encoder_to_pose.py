@@ -9,6 +9,7 @@ R_camera_tcp), gripper width (m); joints per arm = 7 joint angles (rad), gripper
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -49,8 +50,8 @@ def encoder_to_pose(ep: IngestedEpisode, config: DatasetConfig, calibration: Cal
     """
     n = ep.n_frames
     T_camera_tcp: dict[str, np.ndarray] = {}
-    robot_links: dict[str, dict[str, np.ndarray]] | None = {} if link_arms is not None else None
-    exo_links: dict[str, dict[str, np.ndarray]] | None = {} if robot_links is not None and exo_arms else None
+    robot_links: dict[str, Any] | None = {} if link_arms is not None else None
+    exo_links: dict[str, Any] | None = {} if robot_links is not None and exo_arms else None
     state_blocks, joint_blocks = [], []
     violations: dict[str, int] = {}
     for arm in config.arm_names:
@@ -71,10 +72,10 @@ def encoder_to_pose(ep: IngestedEpisode, config: DatasetConfig, calibration: Cal
         joint_blocks.append(np.concatenate([q, width[:, None]], axis=1))
         violations[arm] = count_limit_violations(q, arms[arm].joint_lower_rad, arms[arm].joint_upper_rad)
         if robot_links is not None and link_arms is not None:
-            robot_links[arm] = (LinkPosesByFrame(link_arms[arm], q, width) if links_by_frame  # type: ignore[assignment]
+            robot_links[arm] = (LinkPosesByFrame(link_arms[arm], q, width) if links_by_frame
                                 else link_arms[arm].link_poses(q, width))
         if exo_links is not None and exo_arms is not None:
-            exo_links[arm] = (LinkPosesByFrame(exo_arms[arm], q, width) if links_by_frame  # type: ignore[assignment]
+            exo_links[arm] = (LinkPosesByFrame(exo_arms[arm], q, width) if links_by_frame
                               else exo_arms[arm].link_poses(q, width))
     n_arms = len(config.arm_names)
     state = np.concatenate(state_blocks, axis=1) if state_blocks else np.zeros((n, 0))

@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
                              "randomised 3-D position, 36 short half-resolution episodes (see sample.reach_task)")
     parser.add_argument("--long-minutes", type=float, default=None, metavar="M",
                         help="instead: one episode of M minutes, a rendered ~3 s loop replayed with fresh stamps, "
-                             "no ground truth (memory against episode length; see sample.long_episode)")
+                             "no ground truth (memory against episode length; see tools.sample.long_episode)")
     parser.add_argument("--long-scale", type=float, default=None, metavar="S",
                         help="image size of --long-minutes relative to 640x360 (default 0.5)")
     args = parser.parse_args(argv)

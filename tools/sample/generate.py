@@ -275,15 +275,25 @@ def object_poses(scene: Scene, slot: EpisodeSlot, fks: dict[str, FastArmFk], t_s
     return poses
 
 
-class _Writer:
-    """A RecordingWriter plus the variant's choice of colour and depth messages."""
+class FrameWriter:
+    """A RecordingWriter plus the variant's choice of colour and depth messages (the sample's and the long
+    episode's recordings: one camera timing, one message layout)."""
 
-    def __init__(self, path: Path, variant: RecordingVariant, scene: Scene) -> None:
-        self.w = RecordingWriter(path, encoding=variant.encoding)
+    def __init__(self, path: Path, variant: RecordingVariant, scene: Scene,
+                 compression: Literal["zstd", "lz4", "none"] = "zstd") -> None:
+        self.w = RecordingWriter(path, encoding=variant.encoding, compression=compression)
         self.variant = variant
         self.scene = scene
 
+    def depth_message(self, depth_m: np.ndarray) -> np.ndarray:
+        """The variant's depth image (16UC1 mm or 32FC1 m) of ``depth_m``."""
+        return sensors.depth_to_16uc1(depth_m) if self.variant.depth == "16UC1" else sensors.depth_to_32fc1(depth_m)
+
     def frame(self, stamp_ns: int, rgb: np.ndarray, depth_m: np.ndarray) -> None:
+        self.encoded_frame(stamp_ns, rgb, self.depth_message(depth_m))
+
+    def encoded_frame(self, stamp_ns: int, rgb: np.ndarray, depth: np.ndarray) -> None:
+        """Colour, depth (already :meth:`depth_message`) and camera info of one frame, at the rig's latencies."""
         log = stamp_ns + IMAGE_LATENCY_NS
         v = self.variant
         if v.color in ("jpeg", "png"):
@@ -291,7 +301,6 @@ class _Writer:
                                           log_time_ns=log)
         else:
             self.w.write_color(stamp_ns, rgb, encoding=v.color, log_time_ns=log)
-        depth = sensors.depth_to_16uc1(depth_m) if v.depth == "16UC1" else sensors.depth_to_32fc1(depth_m)
         self.w.write_depth(stamp_ns, depth, log_time_ns=log + 300_000)
         self.w.write_camera_info(stamp_ns, self.scene.intrinsics, log_time_ns=log + 400_000)
 
@@ -482,7 +491,7 @@ class SampleGenerator:
 
         accs = {k: _GtAccumulator(slot, f"{fp.name}#{k}") for k, (slot, _, _) in enumerate(spans)}
         summaries = []
-        writer = _Writer(path, fp.variant, self.scene)
+        writer = FrameWriter(path, fp.variant, self.scene)
         render_pool = ThreadPoolExecutor(max_workers=1)
         try:
             for _, _, kind, i in events:
@@ -504,7 +513,7 @@ class SampleGenerator:
             summaries.append(saver.submit(accs.pop(k).save, gt_dir / f"episode_{spans[k][0].index}.npz"))
         return summaries
 
-    def _frame(self, writer: _Writer, fp: FilePlan, spans: list, accs: dict, links: dict, truth: dict,
+    def _frame(self, writer: FrameWriter, fp: FilePlan, spans: list, accs: dict, links: dict, truth: dict,
                cam_ns: np.ndarray, cam_t: np.ndarray, i: int, render_pool: ThreadPoolExecutor) -> None:
         t = float(cam_t[i])
         slot = active_slot(fp, t)
@@ -567,7 +576,7 @@ class SampleGenerator:
         stamps = timing.jittered_stamps_ns(t0, t0 + int((REFERENCE_FRAMES - 0.5) / timing.CAMERA_RATE_HZ * 1e9),
                                            timing.CAMERA_RATE_HZ, timing.CAMERA_JITTER_S, rrng)
         clean = self.renderer.render_reference({o.name: o.T_world_object for o in self.scene.objects})
-        writer = _Writer(path, REFERENCE_VARIANT, self.scene)
+        writer = FrameWriter(path, REFERENCE_VARIANT, self.scene)
         try:
             for i, stamp in enumerate(stamps):
                 nrng = seeded_rng(self.seed, _RNG_REFERENCE, i)

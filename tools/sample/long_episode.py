@@ -27,12 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
-from recording.writer import RecordingWriter
 from tools.sample import human, sensors, timing
 from tools.sample.generate import (
     ENCODER_LEAD_S,
     IMAGE_LATENCY_NS,
     JOINT_LATENCY_NS,
+    FrameWriter,
     RecordingVariant,
     SampleGenerator,
     SampleSummary,
@@ -85,7 +85,7 @@ def generate_long_episode(out_dir: str | Path, minutes: float, seed: int = 0,
         rec = gen.renderer.render_recorded(object_poses(scene, slot, gen.fks, float(t)), lp, hp)
         rgb, depth_m = sensors.degrade(rec.rgb, rec.depth_m, rec.normal_camera, K, gen.noise,
                                        seeded_rng(seed, _RNG_LONG, j), gen.sensor)
-        loop.append((rgb, sensors.depth_to_16uc1(depth_m)))
+        loop.append((rgb, depth_m))
 
     (out / "recordings").mkdir(parents=True, exist_ok=True)
     for stale in (out / "recordings").glob("*.mcap"):
@@ -112,19 +112,20 @@ def generate_long_episode(out_dir: str | Path, minutes: float, seed: int = 0,
     path = out / "recordings" / "session_000.mcap"
     enc_log = (enc_ns + JOINT_LATENCY_NS).tolist()
     # lz4 chunks: the point is the pipeline's memory, not its zstd decompression
-    with RecordingWriter(path, encoding=LONG_VARIANT.encoding, compression="lz4") as w:
+    writer = FrameWriter(path, LONG_VARIANT, scene, compression="lz4")
+    depth_msgs = [writer.depth_message(depth_m) for _, depth_m in loop]  # encoded once per loop frame
+    try:
         j = 0
         for i, stamp in enumerate(cam_ns.tolist()):
             log = stamp + IMAGE_LATENCY_NS
             while j < len(enc_log) and enc_log[j] <= log:  # messages in log-time order
-                w.write_joints(int(enc_ns[j]), names, positions[j], log_time_ns=enc_log[j])
+                writer.w.write_joints(int(enc_ns[j]), names, positions[j], log_time_ns=enc_log[j])
                 j += 1
-            rgb, depth_mm = loop[frame_of[i]]
-            w.write_color(stamp, rgb, encoding=LONG_VARIANT.color, log_time_ns=log)
-            w.write_depth(stamp, depth_mm, log_time_ns=log + 300_000)
-            w.write_camera_info(stamp, scene.intrinsics, log_time_ns=log + 400_000)
+            writer.encoded_frame(stamp, loop[frame_of[i]][0], depth_msgs[frame_of[i]])
         for k in range(j, len(enc_log)):
-            w.write_joints(int(enc_ns[k]), names, positions[k], log_time_ns=enc_log[k])
+            writer.w.write_joints(int(enc_ns[k]), names, positions[k], log_time_ns=enc_log[k])
+    finally:
+        writer.close()
     summary = SampleSummary(out_dir=out, recordings=[path])
     summary.episodes = [{"index": 0, "source": f"{path.name}#0", "frames": int(len(cam_ns)),
                          "duration_s": round((int(cam_ns[-1]) - int(cam_ns[0])) / 1e9, 3), "task": slot.task,
